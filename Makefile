@@ -1,0 +1,41 @@
+# armpose_ros: `make test` sets everything up in .venv and runs the tests.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+APT_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0
+export MUJOCO_GL ?= egl
+export LP_NUM_THREADS ?= 0
+export ROS_PYTHON_CHECK_FIELDS ?= 1
+
+.PHONY: setup test lint clean apt
+
+setup: apt $(STAMP)
+
+# system libraries for MuJoCo's EGL renderer on Mesa llvmpipe; installed only when absent
+apt:
+	@if ! dpkg -s $(APT_PACKAGES) >/dev/null 2>&1; then \
+	  echo "installing $(APT_PACKAGES)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $(APT_PACKAGES); \
+	fi
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): $(PY) requirements.txt requirements-train.txt requirements-dev.txt setup.py setup.cfg package.xml
+	$(PY) -m pip install -q --disable-pip-version-check -r requirements-dev.txt 2>&1 | grep -v "is ignored: it is neither" || true
+	@$(PY) -c "import rclpy, torch, mujoco, onnxruntime, trimesh, xacro, yourdfpy, rtbdata, rosbags" \
+	  || { echo "dependency installation failed"; exit 1; }
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+test: setup
+	$(PY) -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+clean:
+	rm -rf build install log .pytest_cache
