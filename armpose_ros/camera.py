@@ -114,7 +114,7 @@ class CameraModel:
             in_image = in_front & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
         return Projection(uv, z, in_front, in_image)
 
-    def with_pose(self, T_base_camera: np.ndarray) -> "CameraModel":
+    def with_pose(self, T_base_camera: np.ndarray) -> CameraModel:
         return replace(self, T_base_camera=np.asarray(T_base_camera, dtype=float))
 
     # --- (de)serialization --------------------------------------------------------------
@@ -128,7 +128,7 @@ class CameraModel:
         }
 
     @staticmethod
-    def from_dict(d: dict, extrinsics: dict | None = None, source: str = "camera config") -> "CameraModel":
+    def from_dict(d: dict, extrinsics: dict | None = None, source: str = "camera config") -> CameraModel:
         try:
             K = _matrix(d["camera_matrix"], (3, 3))
             dist = d.get("distortion_coefficients") or {"data": []}
@@ -145,7 +145,7 @@ class CameraModel:
             raise ValueError(f"{source}: {e}") from e
 
     @staticmethod
-    def from_yaml(path, extrinsics_path=None) -> "CameraModel":
+    def from_yaml(path, extrinsics_path=None) -> CameraModel:
         """Read a camera_calibration YAML; extrinsics from its ``extrinsics`` block or another file."""
         path = Path(path)
         if not path.is_file():

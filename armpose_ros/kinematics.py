@@ -77,7 +77,7 @@ class Joint:
         }
 
     @staticmethod
-    def from_dict(d: dict) -> "Joint":
+    def from_dict(d: dict) -> Joint:
         return Joint(d["name"], d["parent"], d["child"], d["type"],
                      np.asarray(d["origin"], dtype=float), np.asarray(d["axis"], dtype=float),
                      float(d["lower"]), float(d["upper"]), float(d.get("velocity", 0.0)))
@@ -109,7 +109,7 @@ class RobotModel:
             k += j.type == "revolute"
         # link -> index of the last actuated joint upstream of it (-1: none, e.g. base_link)
         self.link_joint = np.full(len(self.links), -1)
-        for i, j in enumerate(self.joints, start=1):
+        for i in range(1, len(self.links)):
             qi = self._q_of_joint[i - 1]
             self.link_joint[i] = qi if qi >= 0 else self.link_joint[self.parent_index[i]]
         self._home = self.link_frames(np.zeros(self.dof))
@@ -188,5 +188,5 @@ class RobotModel:
         return {"name": self.name, "root": self.root, "joints": [j.to_dict() for j in self.joints]}
 
     @staticmethod
-    def from_dict(d: dict) -> "RobotModel":
+    def from_dict(d: dict) -> RobotModel:
         return RobotModel(d["name"], [Joint.from_dict(j) for j in d["joints"]], d.get("root", "base_link"))

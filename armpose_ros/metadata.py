@@ -37,7 +37,7 @@ class InputSpec:
                 "std": list(self.std), "channel_order": "RGB", "layout": "NCHW", "scale": 1.0 / 255.0}
 
     @staticmethod
-    def from_dict(d: dict) -> "InputSpec":
+    def from_dict(d: dict) -> InputSpec:
         return InputSpec(int(d["width"]), int(d["height"]), tuple(int(v) for v in d["crop"]),
                          tuple(d.get("mean", (0.485, 0.456, 0.406))), tuple(d.get("std", (0.229, 0.224, 0.225))))
 
@@ -107,7 +107,7 @@ class ModelMetadata:
         }
 
     @staticmethod
-    def from_dict(d: dict, source: str = "metadata") -> "ModelMetadata":
+    def from_dict(d: dict, source: str = "metadata") -> ModelMetadata:
         if d.get("format") != FORMAT:
             raise ValueError(f"{source}: not an armpose_ros model metadata file (format={d.get('format')!r})")
         if d.get("version") != VERSION:
@@ -135,7 +135,7 @@ class ModelMetadata:
         Path(path).write_text(json.dumps(self.to_dict(), indent=1))
 
     @staticmethod
-    def load(path) -> "ModelMetadata":
+    def load(path) -> ModelMetadata:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"model metadata not found: {path}")

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 
 @dataclass(frozen=True)
 class Primitive:
@@ -40,10 +38,10 @@ class Tool:
                                for p in self.primitives]}
 
     @staticmethod
-    def from_dict(d: dict) -> "Tool":
-        return Tool(d["name"], d.get("link", "link_6"),
-                    tuple(Primitive(p["kind"], tuple(p["size"]), tuple(p["xyz"]), tuple(p.get("rgba", (0.3, 0.3, 0.32, 1.0))))
-                          for p in d.get("primitives", [])))
+    def from_dict(d: dict) -> Tool:
+        prims = tuple(Primitive(p["kind"], tuple(p["size"]), tuple(p["xyz"]), tuple(p.get("rgba", _DARK)))
+                      for p in d.get("primitives", []))
+        return Tool(d["name"], d.get("link", "link_6"), prims)
 
 
 _DARK = (0.22, 0.22, 0.24, 1.0)

@@ -41,7 +41,7 @@ class Viewpoint:
         return {"azimuth": self.azimuth, "polar": self.polar, "radius": self.radius, "center": list(self.center)}
 
     @staticmethod
-    def from_dict(d: dict) -> "Viewpoint":
+    def from_dict(d: dict) -> Viewpoint:
         return Viewpoint(float(d["azimuth"]), float(d["polar"]), float(d["radius"]), tuple(d.get("center", (0, 0, 0))))
 
 

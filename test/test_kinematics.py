@@ -15,7 +15,8 @@ def dh_fk(q):
     for (a, alpha, d, off, sign), qi in zip(DH, q, strict=True):
         th = sign * qi + off
         ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(alpha), np.sin(alpha)
-        T = T @ np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1]])
+        T = T @ np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st],
+                          [0, sa, ca, d], [0, 0, 0, 1]])
     return T
 
 
