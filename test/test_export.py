@@ -1,0 +1,63 @@
+"""Export path: torch and onnxruntime agree, and the metadata matches the network's output."""
+import numpy as np
+import pytest
+import torch
+
+from armpose_ros.camera import CameraModel
+from armpose_ros.inference import PerspectiveGeneratorRuntime
+from armpose_ros.metadata import InputSpec, ModelMetadata
+from armpose_ros.paths import data_file
+from armpose_ros.preprocess import workspace_crop
+from armpose_ros.viewpoints import default_viewpoints
+from training.export import build_metadata, export_onnx
+from training.network import NetConfig, PerspectiveGenerator
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    from training.robot_mesh import kr6
+    desc, tool, cloud = kr6("gripper")
+    idx = np.arange(0, len(cloud.P_initial), 211)
+    cfg = NetConfig(input_size=64, n_points=len(idx), widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8)
+    torch.manual_seed(0)
+    mean, std = torch.randn(4, len(idx), 3), torch.rand(4, len(idx), 3) + 0.1
+    net = PerspectiveGenerator(cfg, mean, std)
+    with torch.no_grad():  # non-trivial batch-norm statistics
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+    cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
+    md = build_metadata("tiny", desc, tool, default_viewpoints(4), cam, InputSpec(64, 64, workspace_crop(cam)),
+                        cloud.P_initial[idx], cloud.labels[idx], idx)
+    path = export_onnx(net, md, tmp_path_factory.mktemp("model"))
+    return net.eval(), path
+
+
+def test_torch_and_onnxruntime_agree(exported):
+    net, path = exported
+    rt = PerspectiveGeneratorRuntime(path, threads=1)
+    x = np.random.default_rng(0).normal(size=(8, 3, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy()
+    out = rt.run(x)
+    assert out.shape == ref.shape == (8,) + rt.metadata.output_shape
+    assert np.abs(out - ref).max() < 1e-4  # metres
+
+
+def test_metadata_matches_network(exported):
+    net, path = exported
+    md = ModelMetadata.load(path.with_suffix(".json"))
+    assert md.output_shape == tuple(net.out_mean.shape)
+    assert md.onnx_file == path.name
+
+
+def test_runtime_preprocess_and_errors(exported, tmp_path):
+    _net, path = exported
+    rt = PerspectiveGeneratorRuntime(path, threads=1)
+    img = np.zeros((480, 640, 3), np.uint8)
+    assert rt(img).shape == rt.metadata.output_shape
+    with pytest.raises(ValueError, match="calibration is 640x480"):
+        rt(np.zeros((240, 320, 3), np.uint8))
+    with pytest.raises(FileNotFoundError):
+        PerspectiveGeneratorRuntime(tmp_path / "missing.onnx")

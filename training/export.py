@@ -1,0 +1,40 @@
+"""Export a trained perspective generator to ONNX with its metadata JSON beside it."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from armpose_ros.camera import CameraModel
+from armpose_ros.metadata import InputSpec, Keypoints, ModelMetadata
+from armpose_ros.tool import Tool
+from armpose_ros.viewpoints import Viewpoint
+
+from .network import PerspectiveGenerator
+
+
+def build_metadata(name: str, desc, tool: Tool, viewpoints: list[Viewpoint], camera: CameraModel,
+                   input_spec: InputSpec, P_initial: np.ndarray, labels: np.ndarray,
+                   source_index: np.ndarray | None = None, extra: dict | None = None) -> ModelMetadata:
+    return ModelMetadata(name, desc.model, tool, list(viewpoints), camera, input_spec,
+                         Keypoints(P_initial, labels, source_index), onnx_file=f"{name}.onnx", extra=extra or {})
+
+
+def export_onnx(net: PerspectiveGenerator, metadata: ModelMetadata, out_dir, opset: int = 17) -> Path:
+    """Write ``<name>.onnx`` and ``<name>.json``; returns the ONNX path.  Batch size is dynamic."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    spec = metadata.input
+    if tuple(net.out_mean.shape) != metadata.output_shape:
+        raise ValueError(f"network output {tuple(net.out_mean.shape)} does not match the metadata's "
+                         f"{metadata.output_shape}")
+    net = net.eval().float().to(memory_format=torch.contiguous_format)
+    x = torch.zeros(1, 3, spec.height, spec.width)
+    path = out_dir / f"{metadata.name}.onnx"
+    torch.onnx.export(net, (x,), str(path), input_names=[metadata.input_name], output_names=[metadata.output_name],
+                      dynamic_axes={metadata.input_name: {0: "batch"}, metadata.output_name: {0: "batch"}},
+                      opset_version=opset, dynamo=False)
+    metadata.onnx_file = path.name
+    metadata.save(path.with_suffix(".json"))
+    return path
