@@ -1,0 +1,766 @@
+"""From a predicted point cloud to joint angles: pose estimator, optimizer, refinement, confidence.
+
+Paper sections III.B (pose estimator) and III.C (optimizer), pure numpy/scipy, for any serial
+arm of revolute joints described by a :class:`RobotModel` (the KR 6 R900 sixx here).
+
+Pipeline of :meth:`PoseFitter.fit` for one camera frame:
+
+1. **Averaging** (III.B): the n predicted clouds, one per viewpoint, are brought back to the
+   base frame with ``T_V^-1`` and averaged point by point into ``P_predict`` (m, 3).
+2. **Estimator** (eq. 4, :meth:`PoseFitter.estimate`): joint by joint from the base.  For joint
+   j the predicted points are expressed in the frame of joint j *before* its rotation (built
+   from the angles just found for joints < j: the earlier joints' effect undone), the model
+   points in the frame *after* it; the rotation about the known axis u that maps one onto the
+   other is solved in closed form, weighted least squares: with M = sum_i w_i a_i b_i^T,
+   ``theta = atan2(S, C)``, C = tr M - u^T M u, S = sum_i w_i b_i . (u x a_i); exact for
+   noise-free points, whatever the weights.
+
+   * Pass 0 is the paper's: joint j from the points of its own link (the links joint j drives
+     directly; the tool is part of link_6).  Before any point has been judged, each point's
+     weight is made robust with what a rotation about u cannot change, its distance to the
+     axis and its height along it: a point whose radius or height differs from the model's by
+     e weighs (r_model / r_pred) / (1 + e^2 / max_error^2), which bounds the pull of gross
+     outliers far from the axis.
+   * Own-link points alone are badly conditioned for several joints: the link_1 turret is
+     nearly a cylinder about axis 1 with a ~0.1 m lever arm, link_3 is small, and joints 4-6
+     then see only their own small links (compare ``downstream=False`` in the benchmark).  So
+     ``sweeps`` more passes follow in which joint j uses the points of *all* links downstream
+     of it, with the later joints' effect removed by their current estimate (the model points
+     are posed with it, then expressed in joint j's frame after its rotation).  This is block
+     coordinate descent on the least-squares objective, each step the exact 1-D optimum, and
+     noise-free data stays exact.  The weights are re-computed before each sweep from the
+     residuals, w = 1 / (1 + (r / max_error)^2) (IRLS for a Cauchy loss), so the outliers
+     that the first pass could not see do not drag the sweeps.  A sweep needs only per-link
+     weighted moments of the points (posed with the current frames by 3x3 algebra), so its
+     cost does not grow with the number of points; the sequential part is plain-Python 3x3
+     algebra, faster than numpy for such tiny matrices.
+   * Angles are resolved at every step: the closed form gives an angle mod 2 pi; of the
+     representatives ``theta + 2 pi k`` inside the joint limits the one closest to ``q_ref``
+     (default 0) is taken, and when none is inside, the limit closest in angular distance.
+     This is the exact constrained 1-D optimum, because the one-axis cost is
+     ``const - A cos(theta - theta*)``.  For joint 6 (+-350 deg) and joint 4 (+-185 deg) an
+     angle and the same angle +-360 deg look identical, so no camera can tell them apart:
+     the representative nearest ``q_ref`` is returned (pass the encoder reading or the
+     previous output as ``q_ref`` to follow a joint beyond +-180 deg).
+3. **Optimizer** (III.C): pose the home cloud with the estimate, compute each point's
+   distance to ``P_predict``, drop the worst and re-estimate, until the largest error of the
+   kept points is below ``max_error``.  One point per re-estimate is too slow for the 3 ms
+   budget, so each iteration drops *every* kept point whose error is at least ``drop_ratio``
+   times the worst one (and above ``max_error``), then re-estimates with
+   ``reestimate_sweeps`` warm-started sweeps on the kept points.  ``drop_ratio=1`` is the
+   paper's one-at-a-time rule; the default 0.3 drops the worst and all nearly as bad, so gross
+   outliers go in a few iterations while points near the threshold still go a few at a time,
+   and the loop ends, as in the paper, when the worst kept error is below the threshold.  A
+   link never loses its last ``min_keep`` points (every joint stays solvable); such protected
+   points that are still above the threshold take part in their own joint's fit only, so they
+   cannot pull the earlier joints, they do not count as "the worst" (the loop goes on with the
+   droppable points), and they show in the confidence.  In ``paper`` mode
+   ``final_sweeps`` more sweeps on the kept points finish the coordinate descent.
+   ``downstream=False`` gives the paper's estimator literally (own-link pass only, also as
+   the re-estimate of the optimizer), for comparison.
+4. **Refinement** (``mode="refine"``, the default, beyond the paper): all six angles at once by
+   robust nonlinear least squares (``scipy.optimize.least_squares``, trust-region reflective
+   within the joint limits, Cauchy loss of scale ``refine_scale`` per coordinate, analytic
+   Jacobian ``d p_i / d q_j = w_j x (p_i - o_j)`` from the kinematics) over the kept points,
+   started from the optimizer's result.
+5. **Confidence** per joint, in [0, 1]: from the kept points and their robust weights
+   (Cauchy weights of their residuals), the residual scale and the conditioning of the fit:
+   the Gauss-Newton covariance ``sigma^2 (J^T W J)^-1`` gives a standard deviation
+   ``sigma_q`` per joint, which accounts for the lever arms (spread of the points
+   perpendicular to the axis) and the coupling between joints; the confidence is
+   ``erf(angle_tolerance / (sqrt(2) sigma_q))`` (the probability, under that Gaussian, that
+   the error is below the tolerance) times ``min(1, n_eff / min_support)`` where ``n_eff``
+   is the robust weight of the points on the links the joint moves.  Missing points give no
+   information, corrupted ones get tiny weights, so either way the confidence of the joints
+   they decide falls towards 0 while the other joints keep theirs: the fault monitor can
+   tell "the encoder is wrong" (a confident angle far from the encoder) from "I cannot see
+   this joint now" (low confidence).
+
+Inputs are validated: wrong shapes, NaN/inf in points that are not masked out, or fewer than
+``min_points`` usable points on the links a joint moves raise ``ValueError``; with
+``allow_unobserved=True`` such joints are returned at ``q_ref`` with confidence 0 and
+``observed=False`` instead (what a monitor wants when the wrist is out of view).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.special import erf
+
+from .kinematics import RobotModel
+from .viewpoints import from_viewpoints
+
+MODES = ("paper", "refine")
+DEFAULT_ANGLE_TOLERANCE = math.radians(2.0)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Joint angles from one predicted cloud.
+
+    ``q`` (dof,) rad within the limits; ``confidence`` (dof,) in [0, 1]; ``sigma_q`` (dof,) rad,
+    the estimated standard deviation of each angle; ``kept`` (m,) the points the optimizer kept;
+    ``residual`` (m,) m, distance of each point to the posed model at ``q`` (NaN where the input
+    was masked out); ``observed`` (dof,) False for a joint that had too few points (only with
+    ``allow_unobserved``); ``iterations`` of the optimizer's drop loop; ``nfev`` evaluations of
+    the refinement (0 in paper mode); ``mode`` 'paper' or 'refine'.
+    """
+
+    q: np.ndarray
+    confidence: np.ndarray
+    sigma_q: np.ndarray
+    kept: np.ndarray
+    residual: np.ndarray
+    observed: np.ndarray
+    iterations: int
+    nfev: int
+    mode: str
+
+
+# 3x3 algebra on row-major 9-tuples of floats: the joint-by-joint passes are sequential and tiny,
+# where plain Python beats numpy's per-call overhead several times.
+def _mm(A, B):
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
+    return (a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
+
+
+def _mv_add(A, v, t):
+    return (A[0] * v[0] + A[1] * v[1] + A[2] * v[2] + t[0], A[3] * v[0] + A[4] * v[1] + A[5] * v[2] + t[1],
+            A[6] * v[0] + A[7] * v[1] + A[8] * v[2] + t[2])
+
+
+def _rot_py(u, a):
+    x, y, z = u
+    c, s = math.cos(a), math.sin(a)
+    C = 1.0 - c
+    return (c + x * x * C, x * y * C - z * s, x * z * C + y * s,
+            y * x * C + z * s, c + y * y * C, y * z * C - x * s,
+            z * x * C - y * s, z * y * C + x * s, c + z * z * C)
+
+
+_EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+class PoseFitter:
+    """Joint angles of a serial arm from a predicted keypoint cloud (paper III.B-C, plus refinement).
+
+    ``P_initial`` (m, 3) is the keypoint cloud at the home pose in the base frame, ``labels``
+    (m,) the link index (into ``model.links``) of each point.  ``T_V`` (n, 4, 4), if given,
+    lets :meth:`fit` take the n per-viewpoint clouds directly.
+
+    Parameters (lengths in m, angles in rad):
+      mode: 'paper' (estimator + drop-the-worst optimizer) or 'refine' (then robust joint LSQ).
+      max_error: the optimizer stops when every kept point is closer than this to the model.
+      drop_ratio: per iteration, drop kept points with error >= drop_ratio * worst (1 = paper).
+      sweeps: downstream passes of the estimator after the paper's own-link pass.
+      reestimate_sweeps: warm-started passes after each drop.
+      final_sweeps: passes after the drop loop in paper mode (refine mode solves jointly instead).
+      downstream: False = the paper's estimator literally (each joint from its own link only).
+      max_iterations: cap on the drop loop's iterations.
+      min_keep: points per link that the optimizer never drops.
+      min_points: fewest usable points on the links a joint moves (else ValueError).
+      refine_scale: Cauchy loss scale (m) of the refinement and of the confidence weights.
+      refine_max_nfev, refine_tol: cap on the refinement's evaluations, its x/f/g tolerances.
+      sigma_floor: lower bound (m) of the residual scale used for the confidence.
+      angle_tolerance: the confidence is P(|error| < angle_tolerance); a scalar or (dof,).
+      min_support: robust point count below which the confidence is scaled down.
+      allow_unobserved: return joints with too few points at q_ref with confidence 0, not raise.
+
+    Internally the points are sorted by the joint that carries them, so every per-link
+    operation works on contiguous slices; inputs and outputs keep the caller's order.
+    """
+
+    def __init__(self, model: RobotModel, P_initial, labels, T_V=None, mode: str = "refine",
+                 max_error: float = 0.025, drop_ratio: float = 0.3, sweeps: int = 2,
+                 reestimate_sweeps: int = 1, final_sweeps: int = 6, max_iterations: int = 50, min_keep: int = 3,
+                 min_points: int = 3, refine_scale: float = 0.02, refine_max_nfev: int = 20, refine_tol: float = 1e-6,
+                 sigma_floor: float = 0.001, angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE, min_support: float = 5.0,
+                 allow_unobserved: bool = False, downstream: bool = True):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if not 0.0 < drop_ratio <= 1.0:
+            raise ValueError(f"drop_ratio must be in (0, 1], got {drop_ratio}")
+        if max_error <= 0 or refine_scale <= 0 or sigma_floor <= 0:
+            raise ValueError("max_error, refine_scale and sigma_floor must be positive")
+        if min(sweeps, reestimate_sweeps, final_sweeps, max_iterations) < 0 or min_keep < 1 or min_points < 1:
+            raise ValueError("sweeps, reestimate_sweeps, final_sweeps, max_iterations must be >= 0, "
+                             "min_keep and min_points >= 1")
+        self.model = model
+        self.mode = mode
+        self.max_error = float(max_error)
+        self.drop_ratio = float(drop_ratio)
+        self.sweeps = int(sweeps)
+        self.reestimate_sweeps = int(reestimate_sweeps)
+        self.final_sweeps = int(final_sweeps)
+        self.max_iterations = int(max_iterations)
+        self.min_keep = int(min_keep)
+        self.min_points = int(min_points)
+        self.refine_scale = float(refine_scale)
+        self.refine_max_nfev = int(refine_max_nfev)
+        self.refine_tol = float(refine_tol)
+        self.sigma_floor = float(sigma_floor)
+        self.angle_tolerance = np.broadcast_to(np.asarray(angle_tolerance, dtype=float), (model.dof,)).copy()
+        self.min_support = float(min_support)
+        self.allow_unobserved = bool(allow_unobserved)
+        self.downstream = bool(downstream)
+
+        P0 = np.asarray(P_initial, dtype=float)
+        lab = np.asarray(labels)
+        if P0.ndim != 2 or P0.shape[1] != 3:
+            raise ValueError(f"P_initial must be (m, 3), got shape {P0.shape}")
+        if lab.shape != (len(P0),) or not np.issubdtype(lab.dtype, np.integer):
+            raise ValueError(f"labels must be {len(P0)} integer link indices, got shape {lab.shape} {lab.dtype}")
+        if not np.all(np.isfinite(P0)):
+            raise ValueError("P_initial contains NaN or inf")
+        if len(lab) and (lab.min() < 0 or lab.max() >= len(model.links)):
+            raise ValueError(f"labels must index the model's {len(model.links)} links")
+        self.P_initial = P0
+        self.labels = lab.astype(int)
+        self.m = len(P0)
+        self.dof = model.dof
+        self._build_chain()
+
+        k = model.link_joint[self.labels]  # joint carrying each point (-1: base)
+        self.joint_of_point = k
+        self._perm = np.argsort(k, kind="stable")
+        self._inv = np.empty_like(self._perm)
+        self._inv[self._perm] = np.arange(self.m)
+        ks = k[self._perm]
+        # sorted order: points of joint j (own link) are [start[j], start[j+1]); downstream [start[j], m)
+        self._start = np.searchsorted(ks, np.arange(self.dof + 1), side="left")
+        self._start[self.dof] = self.m
+        self._ks = ks
+        self._down_s = ks[:, None] >= np.arange(self.dof)[None, :]  # (m, dof)
+        Ps = P0[self._perm]
+        a = Ps.copy()
+        for j in range(self.dof):
+            s = slice(self._start[j], self._start[j + 1])
+            a[s] = (Ps[s] - self._C0[j][:3, 3]) @ self._C0[j][:3, :3]
+        self._a = a  # sorted points in the frame of the joint that carries them
+        # own-link points about their joint's axis: height, perpendicular part, radius (for eq. 4)
+        self._own_ua, self._own_ap, self._own_ra = [], [], []
+        for j in range(self.dof):
+            aj = a[self._start[j]:self._start[j + 1]]
+            ua = aj @ self.axes[j]
+            ap = aj - ua[:, None] * self.axes[j]
+            self._own_ua.append(ua)
+            self._own_ap.append(ap)
+            self._own_ra.append(np.linalg.norm(ap, axis=1))
+        counts = self.m - self._start[:self.dof]
+        short = [model.joint_names[j] for j in range(self.dof) if counts[j] < self.min_points]
+        if short:
+            raise ValueError(f"the keypoints leave joint(s) {short} with fewer than {self.min_points} points "
+                             f"on the links they move")
+        self.T_V = None if T_V is None else self._check_T_V(T_V)
+
+    # --- chain ------------------------------------------------------------------------
+    def _build_chain(self):
+        """Serial chain of the actuated joints: C_j(q) = C_{j-1}(q) G_j Rot(u_j, q_j)."""
+        m = self.model
+        H = m.home_frames
+        child = [m.link_index[j.child] for j in m.revolute]
+        parent = [m.link_index[j.parent] for j in m.revolute]
+        G = []
+        for j, jt in enumerate(m.revolute):
+            if m.link_joint[parent[j]] != j - 1:
+                raise ValueError(f"joint '{jt.name}' does not follow joint {j - 1} in a serial chain; "
+                                 "the fitter supports serial arms only")
+            Cprev = np.eye(4) if j == 0 else H[child[j - 1]]
+            G.append(np.linalg.inv(Cprev) @ H[parent[j]] @ jt.origin)
+        G = np.stack(G)
+        self._GR = G[:, :3, :3].copy()
+        self._GR_eye = [bool(np.abs(g - np.eye(3)).max() < 1e-14) for g in self._GR]
+        self._GR[self._GR_eye] = np.eye(3)  # exact, so that skipping the product changes nothing
+        self._Gt = G[:, :3, 3].copy()
+        self._GR_py = [tuple(g.ravel().tolist()) for g in self._GR]
+        self._Gt_py = [tuple(g.tolist()) for g in self._Gt]
+        self.axes = np.stack([jt.axis / np.linalg.norm(jt.axis) for jt in m.revolute])
+        self._axes_py = [tuple(float(v) for v in u) for u in self.axes]
+        self._C0 = np.stack([H[c] for c in child])
+        self._lower = m.lower.astype(float)
+        self._upper = m.upper.astype(float)
+        self._lim = list(zip(self._lower.tolist(), self._upper.tolist(), strict=True))
+
+    def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Frames of the actuated joints' child links at q: R (dof, 3, 3), t (dof, 3) in the base frame."""
+        Rn, tn = _EYE9, _ZERO3
+        Rs, ts = [], []
+        for j, qj in enumerate(np.asarray(q, dtype=float).tolist()):
+            tn = _mv_add(Rn, self._Gt_py[j], tn)
+            Rn = _mm(Rn if self._GR_eye[j] else _mm(Rn, self._GR_py[j]), _rot_py(self._axes_py[j], qj))
+            Rs.append(Rn)
+            ts.append(tn)
+        return np.array(Rs).reshape(self.dof, 3, 3), np.array(ts)
+
+    def _pose_s(self, frames) -> np.ndarray:
+        """Posed keypoints in the internal (sorted) order."""
+        R, t = frames
+        g = self._ks + 1  # frame index per point, 0 = base
+        Rx = np.concatenate([np.eye(3)[None], R])
+        tx = np.concatenate([np.zeros((1, 3)), t])
+        return np.einsum("mij,mj->mi", Rx[g], self._a) + tx[g]
+
+    def _jac_s(self, frames, Pm) -> np.ndarray:
+        """d P_i / d q_j = w_j x (P_i - o_j) for points downstream of joint j: (m, 3, dof), sorted order."""
+        R, t = frames
+        w = np.einsum("jab,jb->ja", R, self.axes)  # joint axes in the base frame
+        d = Pm[:, None, :] - t[None]  # (m, dof, 3)
+        J = np.empty((self.m, 3, self.dof))
+        J[:, 0] = w[:, 1] * d[..., 2] - w[:, 2] * d[..., 1]
+        J[:, 1] = w[:, 2] * d[..., 0] - w[:, 0] * d[..., 2]
+        J[:, 2] = w[:, 0] * d[..., 1] - w[:, 1] * d[..., 0]
+        J *= self._down_s[:, None, :]
+        return J
+
+    def pose_points(self, q) -> np.ndarray:
+        """The keypoints posed at q (m, 3), in the caller's order; equals ``model.pose_points`` (eq. 2)."""
+        return self._pose_s(self.fk(q))[self._inv]
+
+    def jacobian(self, q) -> np.ndarray:
+        """Analytic Jacobian of the posed keypoints (m, 3, dof), in the caller's order."""
+        F = self.fk(q)
+        return self._jac_s(F, self._pose_s(F))[self._inv]
+
+    # --- angles -----------------------------------------------------------------------
+    def resolve(self, theta: float, j: int, ref: float = 0.0) -> float:
+        """theta (mod 2 pi) -> the representative within joint j's limits closest to ref, else the
+        limit closest in angular distance (the exact constrained optimum of the one-axis fit)."""
+        lo, hi = self._lim[j]
+        two_pi = 2.0 * math.pi
+        k0 = math.ceil((lo - theta) / two_pi)
+        k1 = math.floor((hi - theta) / two_pi)
+        if k1 >= k0:
+            k = min(max(round((ref - theta) / two_pi), k0), k1)
+            return theta + two_pi * k
+        d_lo = abs(math.remainder(theta - lo, two_pi))
+        d_hi = abs(math.remainder(theta - hi, two_pi))
+        return lo if d_lo <= d_hi else hi
+
+    def _resolve_all(self, q, q_ref):
+        return np.array([self.resolve(float(q[j]), j, float(q_ref[j])) for j in range(self.dof)])
+
+    # --- input checks -----------------------------------------------------------------
+    def _check_T_V(self, T_V) -> np.ndarray:
+        T_V = np.asarray(T_V, dtype=float)
+        if T_V.ndim != 3 or T_V.shape[1:] != (4, 4) or len(T_V) < 1:
+            raise ValueError(f"T_V must be (n, 4, 4), got shape {T_V.shape}")
+        if not np.all(np.isfinite(T_V)):
+            raise ValueError("T_V contains NaN or inf")
+        R = T_V[:, :3, :3]
+        if np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-6:
+            raise ValueError("T_V rotations are not orthonormal")
+        return T_V
+
+    def _check_mask(self, mask) -> np.ndarray:
+        if mask is None:
+            return np.ones(self.m, dtype=bool)
+        mask = np.asarray(mask)
+        if mask.shape != (self.m,) or mask.dtype != bool:
+            raise ValueError(f"mask must be a boolean array of shape ({self.m},), got {mask.shape} {mask.dtype}")
+        return mask
+
+    def _check_predict(self, P, mask) -> np.ndarray:
+        P = np.asarray(P, dtype=float)
+        if P.shape != (self.m, 3):
+            raise ValueError(f"P_predict must be ({self.m}, 3), got shape {P.shape}")
+        bad = ~np.all(np.isfinite(P), axis=1) & mask
+        if bad.any():
+            raise ValueError(f"P_predict has NaN or inf at {int(bad.sum())} point(s) (first index "
+                             f"{int(np.flatnonzero(bad)[0])}); mask them out explicitly if they are not visible")
+        return P
+
+    def _check_ref(self, q_ref) -> np.ndarray:
+        if q_ref is None:
+            return np.zeros(self.dof)
+        q_ref = np.asarray(q_ref, dtype=float)
+        if q_ref.shape != (self.dof,) or not np.all(np.isfinite(q_ref)):
+            raise ValueError(f"q_ref must be {self.dof} finite angles, got {q_ref}")
+        return q_ref
+
+    def _counts(self, valid_s) -> np.ndarray:
+        """Usable points on the links each joint moves (sorted-order mask)."""
+        c = np.concatenate([np.cumsum(valid_s[::-1])[::-1], [0]])
+        return c[self._start[:self.dof]]
+
+    def observed(self, mask=None) -> np.ndarray:
+        """Joints with at least ``min_points`` usable points on the links they move."""
+        return self._counts(self._check_mask(mask)[self._perm]) >= self.min_points
+
+    def _require(self, valid_s) -> np.ndarray:
+        counts = self._counts(valid_s)
+        obs = counts >= self.min_points
+        if not obs.all() and not self.allow_unobserved:
+            names = [self.model.joint_names[j] for j in np.flatnonzero(~obs)]
+            raise ValueError(f"too few usable points for joint(s) {names} ({counts[~obs].tolist()} < "
+                             f"{self.min_points} on the links they move); cannot estimate them")
+        return obs
+
+    # --- pose estimator (III.B) -------------------------------------------------------
+    def average_views(self, P_views, T_V=None) -> np.ndarray:
+        """(n, m, 3) clouds in the viewpoint frames -> P_predict (m, 3): eq. (3) inverted, mean over views."""
+        T_V = self.T_V if T_V is None else self._check_T_V(T_V)
+        if T_V is None:
+            raise ValueError("average_views needs the viewpoint transforms T_V")
+        P_views = np.asarray(P_views, dtype=float)
+        if P_views.shape != (len(T_V), self.m, 3):
+            raise ValueError(f"expected clouds of shape ({len(T_V)}, {self.m}, 3), got {P_views.shape}")
+        return from_viewpoints(P_views, T_V).mean(axis=0)
+
+    def _group_moments(self, P, w) -> np.ndarray:
+        """Per own-link group g: sum_i w_i [1, a_i]^T [1, y_i] (dof, 4, 4), a_i in joint g's frame.
+
+        These do not depend on q, so they are computed once per set of weights; a sweep poses them
+        with the current frames (:meth:`_base_moments`) instead of posing every point.
+        """
+        X1 = np.empty((self.m, 4))
+        X1[:, 0] = w
+        np.multiply(self._a, w[:, None], out=X1[:, 1:])
+        Y1 = np.empty((self.m, 4))
+        Y1[:, 0] = 1.0
+        Y1[:, 1:] = P
+        cs = np.zeros((self.m + 1, 4, 4))
+        np.cumsum(X1[:, :, None] * Y1[:, None, :], axis=0, out=cs[1:])
+        return cs[self._start[1:]] - cs[self._start[:-1]]
+
+    @staticmethod
+    def _base_moments(G, F) -> np.ndarray:
+        """Group moments with the model points posed by the frames F: x_i = R_g a_i + t_g."""
+        R, t = F
+        H = np.empty_like(G)
+        H[:, 0] = G[:, 0]
+        W, Y = G[:, 0, 0], G[:, 0, 1:]
+        H[:, 1:, 0] = np.einsum("gab,gb->ga", R, G[:, 1:, 0]) + W[:, None] * t
+        H[:, 1:, 1:] = R @ G[:, 1:, 1:] + t[:, :, None] * Y[:, None, :]
+        return H
+
+    def _moments(self, P, w, local=None):
+        """The sweep's moments for weights w: (shared groups, local-only groups or None)."""
+        if local is not None and local.any():
+            return self._group_moments(P, w * ~local), self._group_moments(P, w * local)
+        return self._group_moments(P, w), None
+
+    def _solve_axis(self, j: int, M, q_j: float, ref: float) -> float:
+        """theta = atan2(S, C) of the one-axis fit from M = sum_i w_i a_i b_i^T (row-major 9 floats)."""
+        ux, uy, uz = self._axes_py[j]
+        m0, m1, m2, m3, m4, m5, m6, m7, m8 = M
+        uMu = (ux * (m0 * ux + m1 * uy + m2 * uz) + uy * (m3 * ux + m4 * uy + m5 * uz)
+               + uz * (m6 * ux + m7 * uy + m8 * uz))
+        Cc = m0 + m4 + m8 - uMu
+        Ss = (m5 - m7) * ux + (m6 - m2) * uy + (m1 - m3) * uz
+        if Cc * Cc + Ss * Ss <= 1e-30:  # no point off the axis: keep the angle
+            return q_j
+        return self.resolve(math.atan2(Ss, Cc), j, ref)
+
+    def _own_pass(self, q, P, w, q_ref, obs=None):
+        """The paper's eq. (4), in place on q: joint j from the points of its own link.
+
+        The predicted points b_i are taken into joint j's frame before its rotation, built from
+        the angles just found for joints < j (their effect undone); the model points a_i are the
+        fixed home points in the frame after it.  The one-axis rotation b = Rot(u, theta) a is
+        solved in closed form: theta = atan2(S, C), C = sum w a_perp . b_perp,
+        S = sum w u . (a_perp x b_perp).  For this first pass, before any point has been judged,
+        each point's weight is made robust with what a rotation about u cannot change: its
+        distance to the axis and its height along it.  A point whose radius or height differs
+        from the model's by e gets weight (r_a / r_b) / (1 + e^2 / max_error^2), which bounds the
+        pull of gross outliers far from the axis; noise-free points keep weight 1 (exact result).
+        A joint whose own link has fewer than min_points usable points is fitted from its
+        downstream points as posed at the current q.
+        """
+        st = self._start
+        Rn, tn = _EYE9, _ZERO3
+        s2 = self.max_error ** 2
+        for j in range(self.dof):
+            Rp = Rn if self._GR_eye[j] else _mm(Rn, self._GR_py[j])
+            tp = _mv_add(Rn, self._Gt_py[j], tn)
+            if obs is None or obs[j]:
+                Rpre, tpre = np.array(Rp).reshape(3, 3), np.array(tp)
+                sl = slice(st[j], st[j + 1])
+                wj = w[sl]
+                u = self.axes[j]
+                if np.count_nonzero(wj) >= self.min_points:
+                    ua, ap, ra = self._own_ua[j], self._own_ap[j], self._own_ra[j]
+                else:
+                    sl = slice(st[j], self.m)
+                    wj = w[sl]
+                    F = self.fk(q)
+                    a = (self._pose_s(F)[sl] - F[1][j]) @ F[0][j]
+                    ua = a @ u
+                    ap = a - ua[:, None] * u
+                    ra = np.sqrt(np.einsum("ij,ij->i", ap, ap))
+                b = (P[sl] - tpre) @ Rpre
+                ub = b @ u
+                bp = b - ub[:, None] * u
+                rb = np.sqrt(np.einsum("ij,ij->i", bp, bp))
+                wt = wj * ra / np.maximum(rb, 1e-9) / (1.0 + ((rb - ra) ** 2 + (ub - ua) ** 2) / s2)
+                M = ((ap * wt[:, None]).T @ bp).ravel().tolist()
+                q[j] = self._solve_axis(j, M, float(q[j]), float(q_ref[j]))
+            Rn = _mm(Rp, _rot_py(self._axes_py[j], float(q[j])))
+            tn = tp
+        return q
+
+    def _sweep(self, q, moments, q_ref, obs=None, F=None):
+        """One downstream pass (block coordinate descent), in place on q; returns the new frames.
+
+        Joint j is fitted to all points on the links it moves: the model points posed with the
+        current angles of the later joints, expressed in joint j's frame after its rotation (the
+        later joints' effect thus removed), against the predicted points in its frame before the
+        rotation (the earlier joints' new angles undone).  With M = sum_i w_i a_i b_i^T the fit is
+        the closed form of :meth:`_solve_axis`.  M comes from the per-link weighted moments of
+        :meth:`_moments` (posed with the current frames, summed over the links downstream), so a
+        sweep costs O(dof) small-matrix algebra, independent of the number of points.  Points
+        marked local (in ``moments``) only enter their own joint's fit.  ``F``: frames at q if known.
+        """
+        F = self.fk(q) if F is None else F
+        Gs, Gl = moments
+        H = np.cumsum(self._base_moments(Gs, F)[::-1], axis=0)[::-1]
+        if Gl is not None:
+            H = H + self._base_moments(Gl, F)
+        B, c = self._moments_in_frames(H, F)
+        Bl, cl = B.reshape(self.dof, 9).tolist(), c.tolist()
+        ql, rl = q.tolist(), np.asarray(q_ref, dtype=float).tolist()
+        Rs, ts = [], []
+        Rn, tn = _EYE9, _ZERO3
+        for j in range(self.dof):
+            Rp = Rn if self._GR_eye[j] else _mm(Rn, self._GR_py[j])
+            tp = _mv_add(Rn, self._Gt_py[j], tn)
+            if obs is None or obs[j]:
+                b, (c0, c1, c2) = Bl[j], cl[j]
+                t0, t1, t2 = tp
+                N = (b[0] - c0 * t0, b[1] - c0 * t1, b[2] - c0 * t2, b[3] - c1 * t0, b[4] - c1 * t1, b[5] - c1 * t2,
+                     b[6] - c2 * t0, b[7] - c2 * t1, b[8] - c2 * t2)
+                ql[j] = self._solve_axis(j, _mm(N, Rp), ql[j], rl[j])
+            Rn = _mm(Rp, _rot_py(self._axes_py[j], ql[j]))
+            tn = tp
+            Rs.append(Rn)
+            ts.append(tn)
+        q[:] = ql
+        return np.array(Rs).reshape(self.dof, 3, 3), np.array(ts)
+
+    def _moments_in_frames(self, mom, F):
+        """B_j = R_j^T (XY - t_j Y^T), c_j = R_j^T (X - W t_j): the moments of a_i = R_j^T (x_i - t_j)."""
+        R, t = F
+        W, Y, X, XY = mom[:, 0, 0], mom[:, 0, 1:], mom[:, 1:, 0], mom[:, 1:, 1:]
+        B = np.einsum("jba,jbc->jac", R, XY - t[:, :, None] * Y[:, None, :])
+        c = np.einsum("jba,jb->ja", R, X - W[:, None] * t)
+        return B, c
+
+    def _irls_weights(self, r, kept):
+        """Cauchy weights of the residuals at the current estimate, zero for dropped points."""
+        return kept / (1.0 + (r / self.max_error) ** 2)
+
+    def _sweeps(self, q, P, kept, q_ref, obs, n, local=None, F=None, r=None, every=1):
+        """n downstream sweeps, re-weighting (IRLS) from the residuals every ``every`` sweeps.
+
+        Returns the frames and residuals at the final q.
+        """
+        mom = None
+        for i in range(n):
+            if F is None:
+                F = self.fk(q)
+            if mom is None or i % every == 0:
+                if r is None:
+                    r = self._res_s(q, P, F)
+                mom = self._moments(P, self._irls_weights(r, kept), local)
+            F = self._sweep(q, mom, q_ref, obs=obs, F=F)
+            r = None
+        if F is None:
+            F = self.fk(q)
+        return F, (self._res_s(q, P, F) if r is None else r)
+
+    def _estimate(self, P, valid, q_ref, obs, sweeps) -> np.ndarray:
+        q = q_ref.copy()
+        self._own_pass(q, P, valid.astype(float), q_ref, obs=obs)
+        if self.downstream and sweeps > 0:
+            self._sweeps(q, P, valid, q_ref, obs, sweeps)
+        return q
+
+    def estimate(self, P_predict, mask=None, q_ref=None, sweeps: int | None = None) -> np.ndarray:
+        """Eq. (4) joint by joint from the base on the points in ``mask`` (all by default).
+
+        The paper's own-link pass, then ``sweeps`` (default ``self.sweeps``) downstream passes.
+        """
+        mask = self._check_mask(mask)
+        P = self._check_predict(P_predict, mask)
+        q_ref = self._check_ref(q_ref)
+        ms = mask[self._perm]
+        obs = self._require(ms)
+        Ps = np.where(ms[:, None], P[self._perm], 0.0)
+        return self._estimate(Ps, ms, q_ref, obs, self.sweeps if sweeps is None else sweeps)
+
+    # --- optimizer (III.C) and refinement ---------------------------------------------
+    def residuals(self, q, P_predict) -> np.ndarray:
+        """Distance of each posed keypoint to the predicted one (m,), caller's order."""
+        return np.linalg.norm(self.pose_points(q) - np.asarray(P_predict, dtype=float), axis=1)
+
+    def _res_s(self, q, P, F=None):
+        d = self._pose_s(self.fk(q) if F is None else F) - P
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+    def _protect(self, cand, kept, r):
+        """Un-drop the best candidates of a link that would keep fewer than min_keep points."""
+        st = self._start
+        left = np.concatenate([[0], np.cumsum(kept & ~cand)])
+        n_after = left[st[1:]] - left[st[:-1]]
+        for j in np.flatnonzero(n_after < self.min_keep):
+            idx = np.flatnonzero(cand[st[j]:st[j + 1]]) + st[j]
+            need = min(self.min_keep - n_after[j], len(idx))
+            if need > 0:
+                cand[idx[np.argsort(r[idx])[:need]]] = False
+        return cand
+
+    def _drop_loop(self, q, P, valid, q_ref, obs):
+        """Paper III.C: drop the worst points and re-estimate until the worst kept error < max_error."""
+        kept = valid.copy()
+        it = 0
+        r = self._res_s(q, P)
+        while True:
+            over = kept & (r >= self.max_error)
+            droppable = self._protect(over.copy(), kept, r) if over.any() else over
+            # protected points above the threshold stay, for their own joint's fit only
+            local = over & ~droppable
+            if it >= self.max_iterations or not droppable.any():
+                break
+            cand = droppable & (r >= self.drop_ratio * r[droppable].max())
+            kept &= ~cand
+            it += 1
+            if not self.downstream:  # the paper's re-estimate: eq. (4) again on the kept points
+                q = self._own_pass(q_ref.copy(), P, kept.astype(float), q_ref, obs=obs)
+                r = self._res_s(q, P)
+                continue
+            _, r = self._sweeps(q, P, kept, q_ref, obs, max(1, self.reestimate_sweeps), local=local, r=r,
+                                every=max(1, self.reestimate_sweeps))
+        return q, kept, local, it
+
+    def _refine(self, q, P, kept, obs):
+        """All angles at once: robust (Cauchy) least squares over the kept points, within the limits."""
+        idx = np.flatnonzero(kept)
+        target = P[idx].ravel()
+        cache = {}
+
+        def evaluate(x):
+            key = x.tobytes()
+            if cache.get("key") != key:
+                F = self.fk(x)
+                cache.update(key=key, F=F, Pm=self._pose_s(F))
+            return cache["F"], cache["Pm"]
+
+        def fun(x):
+            return evaluate(x)[1][idx].ravel() - target
+
+        def jac(x):
+            F, Pm = evaluate(x)
+            return self._jac_s(F, Pm)[idx].reshape(-1, self.dof)
+
+        lo, hi = self._lower.copy(), self._upper.copy()
+        x0 = np.clip(q, lo, hi)
+        if not obs.all():  # unobserved joints stay where they are
+            lo[~obs], hi[~obs] = x0[~obs] - 1e-9, x0[~obs] + 1e-9
+        sol = least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", loss="cauchy",
+                            f_scale=self.refine_scale, max_nfev=self.refine_max_nfev,
+                            xtol=self.refine_tol, ftol=self.refine_tol, gtol=self.refine_tol)
+        return sol.x, sol.nfev
+
+    def _confidence_s(self, q, P, kept, obs):
+        F = self.fk(q)
+        Pm = self._pose_s(F)
+        d = Pm - P
+        r2 = np.where(kept, np.einsum("ij,ij->i", d, d), 0.0)
+        w = np.where(kept, 1.0 / (1.0 + r2 / self.refine_scale ** 2), 0.0)
+        sw = w.sum()
+        sigma = self.sigma_floor if sw <= 0 else max(self.sigma_floor, math.sqrt((w @ r2) / (3.0 * sw)))
+        J = self._jac_s(F, Pm) * np.sqrt(w)[:, None, None]
+        J = J.reshape(-1, self.dof)
+        Hm = J.T @ J
+        eps = 1e-12 + 1e-10 * np.trace(Hm)
+        cov = sigma ** 2 * np.linalg.inv(Hm + eps * np.eye(self.dof))
+        sigma_q = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        n_eff = np.concatenate([np.cumsum(w[::-1])[::-1], [0.0]])[self._start[:self.dof]]
+        conf = erf(self.angle_tolerance / (math.sqrt(2.0) * np.maximum(sigma_q, 1e-300)))
+        conf = conf * np.minimum(1.0, n_eff / self.min_support)
+        conf = np.where(obs, conf, 0.0)
+        return np.clip(conf, 0.0, 1.0), sigma_q
+
+    def confidence(self, q, P_predict, kept=None) -> tuple[np.ndarray, np.ndarray]:
+        """(confidence, sigma_q) per joint at q from the kept points (all by default), see the module doc."""
+        kept = self._check_mask(kept)
+        P = self._check_predict(P_predict, kept)
+        ks = kept[self._perm]
+        Ps = np.where(ks[:, None], P[self._perm], 0.0)
+        return self._confidence_s(np.asarray(q, dtype=float), Ps, ks, self._counts(ks) >= self.min_points)
+
+    def fit(self, P, mask=None, q_ref=None, mode: str | None = None) -> FitResult:
+        """Joint angles from ``P``: (n, m, 3) per-viewpoint clouds (needs ``T_V``) or (m, 3) P_predict.
+
+        ``mask`` (m,) bool marks the usable points (default all); ``q_ref`` (dof,) picks the
+        representative of periodic joints (default 0); ``mode`` overrides the fitter's mode.
+        """
+        mode = self.mode if mode is None else mode
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        P = np.asarray(P, dtype=float)
+        mask = self._check_mask(mask)
+        if P.ndim == 3:
+            if self.T_V is None:
+                raise ValueError("per-viewpoint clouds (n, m, 3) need T_V; give T_V to PoseFitter or pass P_predict")
+            P = self.average_views(P)
+        elif P.ndim != 2:
+            raise ValueError(f"expected (n, m, 3) viewpoint clouds or an (m, 3) P_predict, got shape {P.shape}")
+        P = self._check_predict(P, mask)
+        q_ref = self._check_ref(q_ref)
+        ms = mask[self._perm]
+        obs = self._require(ms)
+        Ps = np.where(ms[:, None], P[self._perm], 0.0)
+
+        q = self._estimate(Ps, ms, q_ref, obs, self.sweeps)
+        q, kept, local, it = self._drop_loop(q, Ps, ms, q_ref, obs)
+        nfev = 0
+        if mode == "refine":
+            q, nfev = self._refine(q, Ps, kept, obs)
+        elif self.final_sweeps and self.downstream:
+            self._sweeps(q, Ps, kept, q_ref, obs, self.final_sweeps, local=local, every=2)
+        q = self._resolve_all(q, q_ref)
+        if not obs.all():
+            q = np.where(obs, q, q_ref)
+        conf, sigma_q = self._confidence_s(q, Ps, kept, obs)
+        r = self._res_s(q, Ps)
+        r[~ms] = np.nan
+        return FitResult(q=q, confidence=conf, sigma_q=sigma_q, kept=kept[self._inv], residual=r[self._inv],
+                         observed=obs, iterations=it, nfev=nfev, mode=mode)
+
+
+def corrupt(P: np.ndarray, rng: np.random.Generator, noise: float = 0.005, outlier_fraction: float = 0.3,
+            near: tuple[float, float] = (0.05, 0.5),
+            box: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-1.0, -1.0, 0.0), (1.0, 1.0, 1.4))):
+    """Noisy, partly corrupted copy of a clean cloud (..., m, 3): the evaluation's noise model.
+
+    Gaussian noise of ``noise`` (m) per coordinate on every point, then a random
+    ``outlier_fraction`` of the points of each cloud replaced: half by the true point displaced
+    by ``near`` (m, uniform length, random direction), half by a uniform point inside the
+    workspace ``box``.  Returns (noisy cloud, outlier mask).
+    """
+    P = np.asarray(P, dtype=float)
+    out = P + rng.normal(scale=noise, size=P.shape)
+    m = P.shape[-2]
+    lead = P.shape[:-2]
+    n_out = int(round(outlier_fraction * m))
+    order = np.argsort(rng.random(lead + (m,)), axis=-1)
+    is_out = np.zeros(lead + (m,), dtype=bool)
+    np.put_along_axis(is_out, order[..., :n_out], True, axis=-1)
+    kind = rng.random(lead + (m,)) < 0.5
+    d = rng.normal(size=P.shape)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    d *= rng.uniform(*near, size=lead + (m, 1))
+    lo, hi = np.asarray(box[0], dtype=float), np.asarray(box[1], dtype=float)
+    far = lo + (hi - lo) * rng.random(P.shape)
+    out = np.where(is_out[..., None], np.where(kind[..., None], P + d, far), out)
+    return out, is_out
+
+
+__all__ = ["FitResult", "PoseFitter", "MODES", "corrupt"]
