@@ -22,5 +22,5 @@ setup(
     description="Robot arm joint angles from one RGB camera, as an encoder-fault monitor (ROS 2).",
     license="Apache-2.0",
     tests_require=["pytest"],
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": ["estimator = armpose_ros.ros.estimator_node:main"]},
 )

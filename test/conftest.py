@@ -28,3 +28,66 @@ def kr6_cloud(request):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def ros_env():
+    """An isolated DDS domain for this test run: random ROS_DOMAIN_ID, localhost-only discovery."""
+    import random
+    env = {"ROS_DOMAIN_ID": str(random.SystemRandom().randint(1, 100)),
+           "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_PYTHON_CHECK_FIELDS": "1"}
+    os.environ.update(env)
+    return env
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory):
+    """A tiny random-weight perspective generator exported with its metadata (a plumbing fixture only)."""
+    import torch
+
+    from armpose_ros.camera import CameraModel
+    from armpose_ros.metadata import InputSpec
+    from armpose_ros.paths import data_file
+    from armpose_ros.preprocess import workspace_crop
+    from armpose_ros.viewpoints import default_viewpoints, stack_T_V, to_viewpoints
+    from training.export import build_metadata, export_onnx
+    from training.network import NetConfig, PerspectiveGenerator
+    from training.robot_mesh import kr6
+
+    desc, tool, cloud = kr6("gripper")
+    idx = np.arange(0, len(cloud.P_initial), 211)
+    cfg = NetConfig(input_size=64, n_points=len(idx), widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8)
+    torch.manual_seed(0)
+    # random weights, outputs near the home cloud at each viewpoint (so the fit sees a sane scale)
+    vps = default_viewpoints(4)
+    mean = torch.from_numpy(to_viewpoints(cloud.P_initial[idx], stack_T_V(vps))).float()
+    net = PerspectiveGenerator(cfg, mean, torch.full(mean.shape, 0.01))
+    cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
+    md = build_metadata("tiny", desc, tool, vps, cam, InputSpec(64, 64, workspace_crop(cam)),
+                        cloud.P_initial[idx], cloud.labels[idx], idx)
+    return export_onnx(net, md, tmp_path_factory.mktemp("tiny_model"))
+
+
+@pytest.fixture(scope="session")
+def colcon_install(tmp_path_factory):
+    """``colcon build`` of a copy of the package (once per test run); returns the install folder."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    colcon = shutil.which("colcon", path=str(Path(sys.executable).parent))
+    if colcon is None:
+        pytest.fail("colcon is not installed in this environment (make setup installs it)")
+    work = tmp_path_factory.mktemp("colcon")
+    src = work / "src" / "armpose_ros"
+    src.parent.mkdir()
+    # a copy of the package without the virtual environment or caches
+    skip = (".venv", ".git", "build", "install", "log", "__pycache__", "*.egg-info", ".pytest_cache", "data", "runs",
+            "reports")
+    shutil.copytree(root, src, ignore=shutil.ignore_patterns(*skip))
+    r = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=work, env=dict(os.environ),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return work / "install"

@@ -1,11 +1,8 @@
 """The ament_python layout: package.xml validates, colcon builds, the ament index finds it."""
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -20,24 +17,6 @@ def test_package_xml_validates():
     assert {"rclpy", "sensor_msgs", "diagnostic_msgs", "std_msgs"} <= deps
     assert "python3-pytest" in {d.name for d in pkg.test_depends}
     assert pkg.get_build_type() == "ament_python"
-
-
-@pytest.fixture(scope="module")
-def colcon_install(tmp_path_factory):
-    colcon = shutil.which("colcon", path=str(Path(sys.executable).parent))
-    if colcon is None:
-        pytest.fail("colcon is not installed in this environment (make setup installs it)")
-    work = tmp_path_factory.mktemp("colcon")
-    src = work / "src" / "armpose_ros"
-    src.parent.mkdir()
-    # a copy of the package without the virtual environment or caches
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "install", "log",
-                                                             "__pycache__", "*.egg-info", ".pytest_cache", "data"))
-    env = dict(os.environ)
-    r = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=work, env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return work / "install"
 
 
 def test_colcon_build_installs_share_and_index(colcon_install):

@@ -1,0 +1,165 @@
+"""The estimator core: one RGB camera image in, joint angles with per-joint confidence out.
+
+Pure Python (numpy, onnxruntime, scipy), no rclpy.  One frame goes through
+
+1. **preprocess**: the fixed workspace crop, resize and normalization of the model metadata;
+2. **onnx**: the perspective generator, n clouds in the viewpoint frames;
+3. **fit**: :class:`armpose_ros.fitting.PoseFitter` (average the views into ``P_predict``, the
+   paper's joint-by-joint estimator, the optimizer that drops false points, and, in ``refine``
+   mode, a robust joint least squares), giving angles, confidence and the kept points.
+
+Each stage is timed.  :meth:`Estimator.load` checks that the model files exist, belong to
+the expected robot (joint names, robot name) and were trained for the configured camera;
+it raises :class:`ModelError` with the reason otherwise.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import CameraModel
+from .inference import ModelFiles, PerspectiveGeneratorRuntime
+from .metadata import ModelMetadata
+
+
+class ModelError(RuntimeError):
+    """The model cannot be used (missing, unreadable, for another robot or camera)."""
+
+
+@dataclass
+class Estimate:
+    """The estimator's answer for one image; angles in rad, points in m in the base frame."""
+
+    q: np.ndarray  # (dof,)
+    confidence: np.ndarray  # (dof,) in [0, 1]
+    kept: np.ndarray  # (m,) bool, points the optimizer kept
+    points: np.ndarray  # (m, 3) P_predict, the averaged predicted cloud
+    residual: np.ndarray | None = None  # (m,) m
+    stamp: float | None = None  # the image stamp it belongs to (s), passed through
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    iterations: int = 0
+    mode: str = ""
+
+
+@dataclass(frozen=True)
+class CameraTolerance:
+    focal_rel: float = 0.01  # relative focal length difference
+    center_px: float = 2.0  # principal point difference
+    position_m: float = 0.01  # camera position difference
+    angle_deg: float = 0.5  # camera orientation difference
+
+
+def camera_mismatch(trained: CameraModel, configured: CameraModel, tol: CameraTolerance = CameraTolerance()) -> str:
+    """'' when the configured camera is the one the model was trained for, else why not."""
+    if (trained.width, trained.height) != (configured.width, configured.height):
+        return (f"the camera config is {configured.width}x{configured.height}, but the model was trained for "
+                f"{trained.width}x{trained.height}")
+    Kt, Kc = trained.K, configured.K
+    if np.abs(np.diag(Kc)[:2] / np.diag(Kt)[:2] - 1).max() > tol.focal_rel:
+        return f"the camera focal lengths {np.diag(Kc)[:2].tolist()} differ from the model's {np.diag(Kt)[:2].tolist()}"
+    if np.abs(Kc[:2, 2] - Kt[:2, 2]).max() > tol.center_px:
+        return f"the camera principal point {Kc[:2, 2].tolist()} differs from the model's {Kt[:2, 2].tolist()}"
+    Tt, Tc = trained.T_base_camera, configured.T_base_camera
+    dp = float(np.linalg.norm(Tt[:3, 3] - Tc[:3, 3]))
+    if dp > tol.position_m:
+        return f"the camera is {dp * 100:.1f} cm away from where the model was trained for it (retrain or recalibrate)"
+    cos = (np.trace(Tt[:3, :3].T @ Tc[:3, :3]) - 1) / 2
+    ang = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    if ang > tol.angle_deg:
+        return f"the camera is rotated {ang:.2f} deg from the model's training camera (retrain or recalibrate)"
+    return ""
+
+
+class Estimator:
+    """Image -> :class:`Estimate`.  Build with :meth:`load`, or from a runtime (and a fitter)."""
+
+    def __init__(self, runtime: PerspectiveGeneratorRuntime, fitter=None, fit_mode: str = "refine",
+                 track: bool = True):
+        self.runtime = runtime
+        md = runtime.metadata
+        self.metadata: ModelMetadata = md
+        if fitter is None:
+            from .fitting import PoseFitter
+
+            fitter = PoseFitter(md.robot, md.keypoints.P_initial, md.keypoints.labels, T_V=md.T_V, mode=fit_mode,
+                                allow_unobserved=True)
+        self.fitter = fitter
+        self.track = track  # resolve the periodic joints (a4, a6) nearest the previous estimate
+        self._q_prev: np.ndarray | None = None
+        self._T_V = md.T_V
+
+    # --- what the node needs to know -------------------------------------------------
+    @property
+    def robot(self):
+        return self.metadata.robot
+
+    @property
+    def camera(self) -> CameraModel:
+        return self.metadata.camera
+
+    @property
+    def joint_names(self) -> list[str]:
+        return list(self.metadata.robot.joint_names)
+
+    @property
+    def model_name(self) -> str:
+        return self.metadata.name
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return (self.camera.width, self.camera.height)
+
+    @staticmethod
+    def load(onnx_path, threads: int = 1, fit_mode: str = "refine", joint_names=None, robot_name: str = "",
+             camera: CameraModel | None = None, camera_tolerance: CameraTolerance = CameraTolerance()) -> Estimator:
+        """Load ``<name>.onnx`` + ``<name>.json`` and check them; raises :class:`ModelError` with the reason."""
+        files = ModelFiles.beside(Path(onnx_path))
+        if not files.onnx.is_file():
+            raise ModelError(f"model file not found: {files.onnx}")
+        try:
+            md = ModelMetadata.load(files.metadata)
+        except (OSError, ValueError) as e:
+            raise ModelError(f"model metadata unusable: {e}") from e
+        if joint_names is not None and list(md.robot.joint_names) != list(joint_names):
+            raise ModelError(f"model {files.onnx.name} is for another robot: its joints are "
+                             f"{md.robot.joint_names}, expected {list(joint_names)}")
+        if robot_name and md.robot.name != robot_name:
+            raise ModelError(f"model {files.onnx.name} is for robot '{md.robot.name}', expected '{robot_name}'")
+        if camera is not None:
+            why = camera_mismatch(md.camera, camera, camera_tolerance)
+            if why:
+                raise ModelError(f"model {files.onnx.name} does not fit the configured camera: {why}")
+        try:
+            runtime = PerspectiveGeneratorRuntime(files.onnx, metadata=md, threads=threads)
+        except (OSError, ValueError) as e:
+            raise ModelError(str(e)) from e
+        try:
+            return Estimator(runtime, fit_mode=fit_mode)
+        except ValueError as e:
+            raise ModelError(f"model {files.onnx.name}: keypoints unusable for fitting: {e}") from e
+
+    # --- one frame -------------------------------------------------------------------
+    def estimate(self, image_rgb: np.ndarray, stamp: float | None = None) -> Estimate:
+        """Full camera image (H, W, 3) uint8 RGB -> :class:`Estimate`; ``ValueError`` on a bad image."""
+        t0 = time.perf_counter()
+        x = self.runtime.preprocess(image_rgb)
+        t1 = time.perf_counter()
+        clouds = self.runtime.run(x)[0]  # (n, m, 3) in the viewpoint frames
+        t2 = time.perf_counter()
+        P = self.fitter.average_views(clouds, self._T_V)
+        mask = np.isfinite(P).all(axis=1)
+        q_ref = self._q_prev if (self.track and self._q_prev is not None) else None
+        res = self.fitter.fit(P, mask=None if mask.all() else mask, q_ref=q_ref)
+        t3 = time.perf_counter()
+        q = np.asarray(res.q, dtype=float)
+        self._q_prev = q
+        return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
+                        points=P, residual=np.asarray(res.residual), stamp=stamp,
+                        timings={"preprocess": t1 - t0, "onnx": t2 - t1, "fit": t3 - t2},
+                        iterations=int(res.iterations), mode=str(res.mode))
+
+    def reset(self) -> None:
+        self._q_prev = None

@@ -1,0 +1,249 @@
+"""Encoder-fault monitor: camera estimate vs encoder angles over time -> a level per joint.
+
+Pure numpy, no rclpy.  For each joint the monitor compares the wrapped
+difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
+
+* **persistence**: a level is raised only after its threshold was exceeded in
+  every checked frame for ``persistence_s`` (short noise bursts do not alarm);
+* **hysteresis**: a raised level clears only after the discrepancy stayed below
+  ``clear_fraction`` x its threshold for ``clear_time_s``;
+* **low confidence**: a joint whose estimate confidence is below
+  ``min_confidence`` is not checked: it reports OK, "cannot be checked now (low
+  confidence)", and never ERROR.  Its timers restart; a level already raised is
+  kept (hidden while unchecked) until the joint is checked again and clears;
+* **no encoder value** at an image stamp (dropout, NaN): the joint keeps its
+  level and its timers; after ``stale_after_s`` without a comparison it is STALE.
+
+Times are the image stamps (seconds), so replays at any speed behave the same.
+Levels use diagnostic_msgs' numbering (OK 0, WARN 1, ERROR 2, STALE 3).
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from .kinematics import wrap_angle
+
+
+class Level(IntEnum):
+    OK = 0
+    WARN = 1
+    ERROR = 2
+    STALE = 3
+
+
+LOW_CONFIDENCE = "cannot be checked now (low confidence)"
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    joint_names: tuple[str, ...]
+    warn_deg: tuple[float, ...]
+    error_deg: tuple[float, ...]
+    persistence_s: float = 0.5
+    clear_fraction: float = 0.7
+    clear_time_s: float = 1.0
+    min_confidence: float = 0.5
+    stale_after_s: float = 2.0
+
+    def __post_init__(self):
+        n = len(self.joint_names)
+        for key in ("warn_deg", "error_deg"):
+            v = getattr(self, key)
+            if len(v) != n:
+                raise ValueError(f"{key} needs {n} values (one per joint {list(self.joint_names)}), got {len(v)}")
+            if not all(np.isfinite(x) and x > 0 for x in v):
+                raise ValueError(f"{key} must be positive, got {list(v)}")
+        if any(w >= e for w, e in zip(self.warn_deg, self.error_deg, strict=True)):
+            raise ValueError(f"each WARN threshold must be below its ERROR threshold: warn {list(self.warn_deg)}, "
+                             f"error {list(self.error_deg)}")
+        if not 0.0 < self.clear_fraction <= 1.0:
+            raise ValueError(f"clear_fraction must be in (0, 1], got {self.clear_fraction}")
+        if self.persistence_s < 0 or self.clear_time_s < 0 or self.stale_after_s <= 0:
+            raise ValueError("persistence_s and clear_time_s must be >= 0, stale_after_s > 0")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+
+
+@dataclass(frozen=True)
+class JointReport:
+    """One joint's state after an update; angles in radians (the node converts to degrees)."""
+
+    name: str
+    level: Level
+    message: str
+    encoder: float = np.nan
+    estimate: float = np.nan
+    discrepancy: float = np.nan  # |wrapped difference|
+    confidence: float = np.nan
+    warn: float = np.nan
+    error: float = np.nan
+    checked: bool = False  # compared in the last update
+
+
+@dataclass
+class _Latch:
+    """Raise/clear timing of one level of one joint."""
+
+    active: bool = False
+    above_since: float | None = None  # first stamp of the current run above the threshold
+    below_since: float | None = None  # first stamp of the current run below the clear threshold
+
+    def step(self, t: float, d: float, thr: float, cfg: MonitorConfig) -> None:
+        if not self.active:
+            self.below_since = None
+            if d >= thr:
+                self.above_since = t if self.above_since is None else self.above_since
+                if t - self.above_since >= cfg.persistence_s:
+                    self.active, self.above_since = True, None
+            else:
+                self.above_since = None
+        else:
+            self.above_since = None
+            if d < cfg.clear_fraction * thr:
+                self.below_since = t if self.below_since is None else self.below_since
+                if t - self.below_since >= cfg.clear_time_s:
+                    self.active, self.below_since = False, None
+            else:
+                self.below_since = None
+
+    def restart_timers(self) -> None:
+        self.above_since = self.below_since = None
+
+
+@dataclass
+class _Joint:
+    warn: _Latch = field(default_factory=_Latch)
+    error: _Latch = field(default_factory=_Latch)
+    last_checked: float | None = None
+    report: JointReport | None = None
+
+    @property
+    def latched(self) -> Level:
+        return Level.ERROR if self.error.active else Level.WARN if self.warn.active else Level.OK
+
+
+class FaultMonitor:
+    def __init__(self, config: MonitorConfig):
+        self.config = config
+        self.warn = np.radians(np.asarray(config.warn_deg, dtype=float))
+        self.error = np.radians(np.asarray(config.error_deg, dtype=float))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state (e.g. when time jumps back)."""
+        self._joints = [_Joint() for _ in self.config.joint_names]
+        self.last_t: float | None = None
+        self._start: float | None = None
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.config.joint_names
+
+    def update(self, t: float, estimate, confidence, encoder=None) -> list[JointReport]:
+        """One frame at stamp ``t`` (s): estimate (dof,) rad, confidence (dof,) in [0, 1], encoder (dof,) or None.
+
+        Encoder entries that are NaN (no value at this stamp) are not compared.  A
+        stamp before the previous one resets the monitor first.
+        """
+        cfg = self.config
+        n = len(cfg.joint_names)
+        t = float(t)
+        if self.last_t is not None and t < self.last_t:
+            self.reset()
+        if self._start is None:
+            self._start = t
+        self.last_t = t
+        est = np.asarray(estimate, dtype=float).reshape(n)
+        conf = np.asarray(confidence, dtype=float).reshape(n)
+        enc = np.full(n, np.nan) if encoder is None else np.asarray(encoder, dtype=float).reshape(n)
+        d = np.abs(wrap_angle(est - enc))
+        out = []
+        for j, name in enumerate(cfg.joint_names):
+            st = self._joints[j]
+            common = dict(encoder=enc[j], estimate=est[j], confidence=conf[j], warn=self.warn[j], error=self.error[j])
+            if not np.isfinite(est[j]) or not (conf[j] >= cfg.min_confidence):
+                st.warn.restart_timers()
+                st.error.restart_timers()
+                st.last_checked = t  # the joint was looked at: not stale, just not checkable
+                rep = JointReport(name, Level.OK, LOW_CONFIDENCE, discrepancy=d[j], checked=False, **common)
+            elif not np.isfinite(enc[j]):
+                last = st.last_checked if st.last_checked is not None else self._start
+                if t - last > cfg.stale_after_s:
+                    rep = JointReport(name, Level.STALE, f"no encoder value for {t - last:.1f} s (not compared)",
+                                      checked=False, **common)
+                else:
+                    lvl = st.latched
+                    rep = JointReport(name, lvl, _message(lvl) + "; no encoder value at this image (not compared)",
+                                      checked=False, **common)
+            else:
+                st.warn.step(t, d[j], self.warn[j], cfg)
+                st.error.step(t, d[j], self.error[j], cfg)
+                st.last_checked = t
+                lvl = st.latched
+                rep = JointReport(name, lvl, _message(lvl), discrepancy=d[j], checked=True, **common)
+            st.report = rep
+            out.append(rep)
+        return out
+
+    def reports(self) -> list[JointReport]:
+        """The reports of the last update (STALE "no estimate yet" before the first)."""
+        return [st.report if st.report is not None else JointReport(name, Level.STALE, "no estimate yet")
+                for name, st in zip(self.config.joint_names, self._joints, strict=True)]
+
+    def levels(self) -> list[Level]:
+        return [r.level for r in self.reports()]
+
+
+def _message(level: Level) -> str:
+    return {Level.OK: "encoder agrees with the camera",
+            Level.WARN: "encoder disagrees with the camera (WARN threshold exceeded)",
+            Level.ERROR: "encoder disagrees with the camera (ERROR threshold exceeded): possible encoder fault"}[level]
+
+
+class RateMeter:
+    """Events per second over a sliding window (arrival times on one clock)."""
+
+    def __init__(self, window_s: float = 2.0):
+        self.window_s = window_s
+        self._t: deque[float] = deque()
+        self.count = 0
+
+    def tick(self, now: float) -> None:
+        self.count += 1
+        self._t.append(now)
+        self._trim(now)
+
+    def _trim(self, now: float) -> None:
+        while self._t and now - self._t[0] > self.window_s:
+            self._t.popleft()
+
+    def rate(self, now: float) -> float:
+        self._trim(now)
+        if len(self._t) < 2:
+            return 0.0
+        span = max(now - self._t[0], self._t[-1] - self._t[0])
+        return (len(self._t) - 1) / span if span > 0 else 0.0
+
+
+class Window:
+    """The last ``size`` values of a quantity, with percentiles."""
+
+    def __init__(self, size: int = 300):
+        self._v: deque[float] = deque(maxlen=size)
+
+    def add(self, v: float) -> None:
+        self._v.append(float(v))
+
+    def __len__(self) -> int:
+        return len(self._v)
+
+    def percentile(self, p: float) -> float:
+        return float(np.percentile(np.fromiter(self._v, float), p)) if self._v else float("nan")
+
+    @property
+    def last(self) -> float:
+        return self._v[-1] if self._v else float("nan")

@@ -1,0 +1,576 @@
+"""``ros2 run armpose_ros estimator``: the thin rclpy node around the pure estimator core.
+
+Subscribes ``image`` (sensor_msgs/Image) and ``joint_states`` (sensor_msgs/JointState);
+publishes ``~/joint_states`` (the camera's estimate), ``/diagnostics`` (one status per joint
+and one for the pipeline), ``~/debug_image`` (the operator view) and ``~/points`` (the
+predicted cloud, PointCloud2 in the base frame).  See the README's "Estimator node" section.
+
+Threading: the image callback only stores the newest image (replacing, and counting as
+dropped, one that was not processed yet); a worker thread estimates, so the executor stays
+free for joint states and timers and latency never piles up.  Every failure of one input is
+caught, reported on the pipeline status and logged (throttled); the node goes on.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
+from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
+
+from ..camera import CameraModel
+from ..estimator import Estimator, ModelError
+from ..image_decode import ImageDecodeError, byte_array, decode_msg
+from ..monitor import FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window
+from ..paths import SOURCE_ROOT, data_file, share_dir
+from ..sync import EncoderBuffer
+
+NODE_NAME = "armpose_estimator"
+DEFAULT_MODEL = ("models", "kr6r900sixx.onnx")
+DEFAULT_CAMERA = ("config", "camera.yaml")
+JOINTS = ["joint_a1", "joint_a2", "joint_a3", "joint_a4", "joint_a5", "joint_a6"]
+STAGES = ("decode", "preprocess", "onnx", "fit", "publish")
+LEVEL_BYTES = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN,
+               Level.ERROR: DiagnosticStatus.ERROR, Level.STALE: DiagnosticStatus.STALE}
+
+# name -> (default, description); read once at start-up (read-only)
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "model_path": ("", "ONNX model of the perspective generator (its .json metadata beside it); empty: "
+                       "models/kr6r900sixx.onnx in the installed share folder, else the source tree"),
+    "camera_config": ("", "camera_calibration YAML with an extrinsics block; empty: config/camera.yaml "
+                          "(share folder, else source tree). Must match the camera the model was trained for"),
+    "robot_name": ("kuka_kr6r900sixx", "robot name the model metadata must carry (empty: do not check)"),
+    "joint_names": (JOINTS, "the robot's joints in the model's order; the names published on ~/joint_states"),
+    "encoder_joint_names": (JOINTS, "names of the same joints (same order) in the incoming joint_states"),
+    "base_frame": ("base_link", "frame_id of ~/points (the robot base frame)"),
+    "hardware_id": ("kuka_kr6r900sixx", "hardware_id of the diagnostic statuses"),
+    "sync_tolerance_s": (0.05, "encoder samples at most this far (s) from an image stamp are used; images "
+                               "without any are estimated but not compared"),
+    "sync_wait_s": (0.02, "when no encoder sample newer than an image stamp has arrived yet, wait this long (s) "
+                          "for one before using the newest sample"),
+    "encoder_history_s": (2.0, "seconds of joint states kept for pairing with image stamps"),
+    "warn_threshold_deg": ([3.0, 3.0, 4.0, 6.0, 6.0, 12.0], "per-joint WARN threshold of |estimate - encoder| (deg)"),
+    "error_threshold_deg": ([6.0, 6.0, 8.0, 12.0, 12.0, 25.0],
+                            "per-joint ERROR threshold of |estimate - encoder| (deg)"),
+    "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),
+    "clear_fraction": (0.7, "hysteresis: a level clears when the discrepancy is below this fraction of its "
+                            "threshold ..."),
+    "clear_time_s": (1.0, "... for this long (s)"),
+    "min_confidence": (0.5, "joints whose estimate confidence is below this are not checked (OK, 'cannot be "
+                            "checked now'), never ERROR"),
+    "diagnostics_period_s": (1.0, "period of /diagnostics (s); a level change is published at once"),
+    "encoder_timeout_s": (1.0, "no joint_states for this long (s): joint statuses STALE"),
+    "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
+    "input_problem_hold_s": (5.0, "an input problem (bad image, bad joint_states, ...) keeps the pipeline at "
+                                  "WARN for this long (s)"),
+    "onnx_threads": (2, "onnxruntime intra-op threads"),
+    "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
+                           "least squares)"),
+    "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
+                                      "drivers; Fast DDS loses most large frames over best effort) or best_effort "
+                                      "(needed for a best-effort publisher)"),
+    "publish_debug_image": (True, "publish ~/debug_image, the operator overlay (only drawn while subscribed)"),
+    "publish_points": (True, "publish ~/points, the predicted cloud (only built while subscribed)"),
+}
+
+
+def default_file(*parts: str) -> tuple[str, str]:
+    """(path, note): the installed share folder's file, else the source tree's; when neither exists,
+    the share folder's path and a note naming the places searched."""
+    p = data_file(*parts)
+    if p.exists():
+        return str(p), ""
+    roots = [share_dir()] + ([SOURCE_ROOT] if (SOURCE_ROOT / "package.xml").is_file() else [])  # a checkout
+    searched = list(dict.fromkeys(str(r.joinpath(*parts)) for r in roots))
+    return searched[0], " (searched " + ", ".join(searched) + ")"
+
+
+def stamp_to_sec(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+@dataclass
+class _Problem:
+    since: float
+    message: str
+    count: int = 1
+
+
+class EstimatorNode(Node):
+    """The estimator node.  ``estimator`` (optional): any object with ``estimate(image_rgb, stamp)``
+    returning an :class:`~armpose_ros.estimator.Estimate`, and ``robot``, ``camera``,
+    ``joint_names``, ``model_name``; default: :meth:`Estimator.load` of the ``model_path`` parameter.
+    ``frame_hook(record: dict)`` is called after every processed frame (benchmarks, tests)."""
+
+    def __init__(self, estimator=None, *, node_name: str = NODE_NAME, frame_hook=None, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._lock = threading.RLock()
+        self._wake = threading.Condition(self._lock)
+        self._encoder_arrived = threading.Condition(self._lock)
+        self._frame_hook = frame_hook
+        self._problems: dict[str, dict[str, _Problem]] = {}
+        self._last_log: dict[str, float] = {}
+        self._pending = None
+        self._running = True
+        self._dirty = False  # something that may change a level happened since the last check
+        self.counts = {"processed": 0, "dropped": 0, "lost": 0, "images_rejected": 0, "not_compared": 0,
+                       "failed": 0}
+        self._image_rate, self._joint_rate, self._proc_rate = RateMeter(), RateMeter(), RateMeter()
+        self._stage = {s: Window() for s in STAGES}
+        self._latency = Window()
+        self._last_image_arrival: float | None = None
+        self._last_image_stamp: float | None = None
+        self._last_processed_stamp: float | None = None
+        self._last_published_levels = None
+        self._last_diag_time = -math.inf
+        self.setup_error = ""
+        self.estimator = None
+        self.monitor: FaultMonitor | None = None
+        self.buffer: EncoderBuffer | None = None
+        self.camera: CameraModel | None = None
+
+        p = self._declare_all()
+        self.params = p
+        self.joint_names = list(p["joint_names"])
+        self.model_path = ""
+        self.model_name = ""
+        self._setup(p, estimator)
+
+        rel = ReliabilityPolicy.BEST_EFFORT if str(p["image_reliability"]).lower() == "best_effort" \
+            else ReliabilityPolicy.RELIABLE
+        if str(p["image_reliability"]).lower() not in ("reliable", "best_effort"):
+            self._problem("parameters", f"image_reliability '{p['image_reliability']}' is not reliable or "
+                                        "best_effort; using reliable")
+        image_qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=rel)
+        self._image_sub = self.create_subscription(
+            Image, "image", self._on_image, image_qos,
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_image_qos_incompatible,
+                                                       message_lost=self._on_images_lost))
+        self._joint_sub = self.create_subscription(
+            JointState, "joint_states", self._on_joint_states, 100,
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._on_joint_qos_incompatible))
+        self._joint_pub = self.create_publisher(JointState, "~/joint_states", 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._debug_pub = self.create_publisher(Image, "~/debug_image", 1) if p["publish_debug_image"] else None
+        self._points_pub = self.create_publisher(PointCloud2, "~/points", 1) if p["publish_points"] else None
+        period = float(p["diagnostics_period_s"])
+        if not period > 0:
+            self._problem("parameters", f"diagnostics_period_s must be > 0, got {period}; using 1.0")
+            period = 1.0
+        self._diag_period = period
+        self._timer = self.create_timer(min(0.1, period), self._on_timer)
+        self._worker = threading.Thread(target=self._work, name="armpose_estimator_worker", daemon=True)
+        self._worker.start()
+        if self.setup_error:
+            self.get_logger().error(f"not estimating: {self.setup_error}")
+        else:
+            self.get_logger().info(f"estimating with model '{self.model_name}' ({self.model_path or 'injected'}); "
+                                   f"images on {self._image_sub.topic_name}, encoders on "
+                                   f"{self._joint_sub.topic_name}")
+
+    # --- parameters and setup -----------------------------------------------------------
+    def _declare_all(self) -> dict:
+        out = {}
+        for name, (default, description) in PARAMETERS.items():
+            out[name] = self._declare(name, default, description)
+        return out
+
+    def _declare(self, name, default, description):
+        try:
+            return self.declare_parameter(
+                name, default, ParameterDescriptor(description=description, read_only=True)).value
+        except InvalidParameterTypeException:
+            pass
+        # the params file gave another type (e.g. 1 for 1.0): accept what can be converted
+        value = self.declare_parameter(
+            name, default, ParameterDescriptor(description=description, read_only=True, dynamic_typing=True)).value
+        try:
+            if isinstance(default, bool):
+                if not isinstance(value, bool):
+                    raise TypeError
+                return value
+            if isinstance(default, float | int):
+                return type(default)(value)
+            if isinstance(default, list):
+                return [type(default[0])(v) for v in value]
+            return str(value)
+        except (TypeError, ValueError):
+            self._problem("parameters", f"parameter {name}={value!r} has the wrong type "
+                                        f"(expected {type(default).__name__}); using {default!r}")
+            return default
+
+    def _setup(self, p: dict, estimator) -> None:
+        """Camera, model, monitor and encoder buffer; on failure the node runs and reports ERROR."""
+        try:
+            cam_path, note = (p["camera_config"], "") if p["camera_config"] else default_file(*DEFAULT_CAMERA)
+            try:
+                self.camera = CameraModel.from_yaml(cam_path)
+            except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:
+                raise RuntimeError(f"camera config unreadable: {e}{note}") from e
+            if estimator is None:
+                self.model_path, note = (p["model_path"], "") if p["model_path"] else default_file(*DEFAULT_MODEL)
+                try:
+                    estimator = Estimator.load(self.model_path, threads=int(p["onnx_threads"]),
+                                               fit_mode=str(p["fit_mode"]), joint_names=self.joint_names,
+                                               robot_name=str(p["robot_name"]), camera=self.camera)
+                except ModelError as e:
+                    raise RuntimeError(f"{e}{note}") from e
+            self.model_name = str(getattr(estimator, "model_name", type(estimator).__name__))
+            names = list(getattr(estimator, "joint_names", self.joint_names))
+            if names != self.joint_names:
+                raise RuntimeError(f"the estimator's joints {names} differ from the joint_names parameter "
+                                   f"{self.joint_names}")
+            cfg = MonitorConfig(tuple(self.joint_names), tuple(p["warn_threshold_deg"]),
+                                tuple(p["error_threshold_deg"]), float(p["persistence_s"]),
+                                float(p["clear_fraction"]), float(p["clear_time_s"]), float(p["min_confidence"]),
+                                stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])))
+            self.monitor = FaultMonitor(cfg)
+            self.buffer = EncoderBuffer(self.joint_names, list(p["encoder_joint_names"]),
+                                        float(p["sync_tolerance_s"]), float(p["encoder_history_s"]),
+                                        stale_after_s=float(p["encoder_timeout_s"]))
+            self.estimator = estimator
+        except (RuntimeError, ValueError, TypeError) as e:
+            self.setup_error = str(e)
+            self.estimator = None
+
+    @property
+    def ready(self) -> bool:
+        return self.estimator is not None and not self.setup_error
+
+    # --- problems (input faults that must be reported, never raised) ----------------------
+    def _problem(self, kind: str, message: str) -> None:
+        """Record an input problem of ``kind``; the last few distinct messages of each kind are kept."""
+        now = time.monotonic()
+        with self._lock:
+            msgs = self._problems.setdefault(kind, {})
+            pr = msgs.pop(message, None)
+            msgs[message] = _Problem(now, message, 1 if pr is None else pr.count + 1)
+            self._dirty = True
+            while len(msgs) > 3:
+                msgs.pop(next(iter(msgs)))
+        if now - self._last_log.get(kind, -math.inf) > 5.0:
+            self._last_log[kind] = now
+            self.get_logger().warning(f"{kind}: {message}")
+
+    def _active_problems(self, now: float) -> list[tuple[str, _Problem]]:
+        """(kind, problem) of the problems seen within input_problem_hold_s, newest first."""
+        hold = float(self.params["input_problem_hold_s"])
+        items = [(k, v) for k, msgs in self._problems.items() for v in msgs.values()
+                 if k == "parameters" or now - v.since <= hold]
+        return sorted(items, key=lambda kv: -kv[1].since)
+
+    # --- callbacks ----------------------------------------------------------------------
+    def _on_image(self, msg: Image) -> None:
+        now = time.monotonic()
+        with self._wake:
+            self._image_rate.tick(now)
+            self._last_image_arrival = now
+            if self._pending is not None:
+                self.counts["dropped"] += 1
+            self._pending = (msg, now)
+            self._wake.notify()
+
+    def _on_image_qos_incompatible(self, event) -> None:
+        policy = qos_policy_name_from_kind(event.last_policy_kind)
+        self._problem("image_qos", f"an image publisher has an incompatible QoS ({policy}); with a best-effort "
+                                   "camera set image_reliability: best_effort")
+
+    def _on_joint_qos_incompatible(self, event) -> None:
+        policy = qos_policy_name_from_kind(event.last_policy_kind)
+        self._problem("joint_states_qos", f"a joint_states publisher has an incompatible QoS ({policy})")
+
+    def _on_images_lost(self, event) -> None:
+        with self._lock:
+            self.counts["lost"] += int(event.total_count_change)
+
+    def _on_joint_states(self, msg: JointState) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._joint_rate.tick(now)
+            if self.buffer is None:
+                return
+            problems = self.buffer.add(stamp_to_sec(msg.header.stamp), msg.name, msg.position, arrival=now)
+            self._encoder_arrived.notify_all()
+        for p in problems:
+            self._problem("joint_states", p)
+
+    def _work(self) -> None:
+        while True:
+            with self._wake:
+                while self._running and self._pending is None:
+                    self._wake.wait(0.5)
+                if not self._running:
+                    return
+                msg, arrival = self._pending
+                self._pending = None
+            try:
+                self._process(msg, arrival)
+            except Exception as e:  # never let one frame kill the worker
+                self.counts["failed"] += 1
+                self._problem("processing", f"frame failed: {type(e).__name__}: {e}")
+                self.get_logger().debug(traceback.format_exc())
+
+    # --- one frame ----------------------------------------------------------------------
+    def _process(self, msg: Image, arrival: float) -> None:
+        if not self.ready:
+            self.counts["images_rejected"] += 1
+            return
+        t0 = time.perf_counter()
+        try:
+            rgb = decode_msg(msg, expected_size=(self.camera.width, self.camera.height))
+        except ImageDecodeError as e:
+            self.counts["images_rejected"] += 1
+            self._problem("image", f"image rejected: {e}")
+            return
+        t_decode = time.perf_counter() - t0
+        stamp = stamp_to_sec(msg.header.stamp)
+        comparable = True
+        if stamp == 0.0:
+            comparable = False
+            self.counts["not_compared"] += 1
+            self._problem("image_stamp", "image header.stamp is zero (not set by the camera driver): estimated, "
+                                         "not compared with the encoders")
+        elif self._last_processed_stamp is not None and stamp < self._last_processed_stamp:
+            self._problem("image_stamp", f"image stamp went backwards by {self._last_processed_stamp - stamp:.3f} s "
+                                         "(clock reset or replay?): fault timers restarted")
+        try:
+            est = self.estimator.estimate(rgb, stamp=stamp)
+        except ValueError as e:
+            self.counts["failed"] += 1
+            self._problem("estimate", f"estimation failed: {e}")
+            return
+        # the estimate does not depend on the encoders: publish it first
+        t1 = time.perf_counter()
+        self._publish_estimate(msg, est)
+        published = time.monotonic()
+        if self._points_pub is not None and self._points_pub.get_subscription_count() > 0:
+            self._publish_points(msg, est)
+        t_pub = time.perf_counter() - t1
+        enc = None
+        with self._lock:
+            if comparable:
+                self._wait_for_encoder(stamp)
+                look = self.buffer.lookup(stamp)
+                if look.any:
+                    enc = look.positions
+                else:
+                    self.counts["not_compared"] += 1
+                    if not self.buffer.is_stale(time.monotonic()):  # stale is reported as STALE
+                        self._problem("sync", f"image not compared: {look.reason}")
+                if look.any and not look.all:
+                    self._problem("sync", f"some joints not compared: {look.reason}")
+                before = self.monitor.levels()
+                self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc)
+                self._dirty |= self.monitor.levels() != before
+                self._last_processed_stamp = stamp
+        if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0:
+            t2 = time.perf_counter()
+            self._publish_debug(msg, rgb, est, enc)
+            t_pub += time.perf_counter() - t2
+        done = time.monotonic()
+        timings = {"decode": t_decode, **est.timings, "publish": t_pub}
+        with self._lock:
+            self.counts["processed"] += 1
+            self._proc_rate.tick(done)
+            self._latency.add(published - arrival)
+            for k, w in self._stage.items():
+                if k in timings:
+                    w.add(timings[k])
+            self._last_image_stamp = stamp
+        if self._frame_hook is not None:
+            self._frame_hook({"stamp": stamp, "arrival": arrival, "published": published, "done": done,
+                              "latency": published - arrival, "timings": timings, "dropped": self.counts["dropped"],
+                              "compared": enc is not None})
+        if self._dirty:  # a level may have changed: publish at once (the timer covers the rest)
+            self._dirty = False
+            self._maybe_publish_diagnostics()
+
+    def _wait_for_encoder(self, stamp: float) -> None:
+        """Wait (lock held) up to sync_wait_s for a sample at or after ``stamp``, so that the encoder
+        positions are interpolated rather than held, when a usable but older sample is all there is."""
+        deadline = time.monotonic() + float(self.params["sync_wait_s"])
+        tol = self.buffer.tolerance_s
+        while self._running:
+            newest = self.buffer.newest_stamp
+            left = deadline - time.monotonic()
+            if newest is None or newest >= stamp or newest < stamp - tol or left <= 0:
+                return
+            self._encoder_arrived.wait(left)
+
+    def _publish_estimate(self, img: Image, est) -> None:
+        js = JointState()
+        js.header.stamp = img.header.stamp
+        js.name = list(self.joint_names)
+        js.position = [float(v) for v in est.q]
+        self._joint_pub.publish(js)
+
+    def _publish_points(self, img: Image, est) -> None:
+        P = np.asarray(est.points, dtype=np.float32).reshape(-1, 3)
+        kept = np.asarray(est.kept, dtype=np.float32).reshape(-1, 1)
+        data = np.concatenate([P, kept], axis=1).astype(np.float32)
+        pc = PointCloud2()
+        pc.header.stamp = img.header.stamp
+        pc.header.frame_id = str(self.params["base_frame"])
+        pc.height, pc.width = 1, len(P)
+        pc.fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+                     for i, n in enumerate(("x", "y", "z", "kept"))]
+        pc.is_bigendian = False
+        pc.point_step, pc.row_step = 16, 16 * len(P)
+        pc.is_dense = bool(np.isfinite(P).all())
+        pc.data = byte_array(data)
+        self._points_pub.publish(pc)
+
+    def _publish_debug(self, img: Image, rgb, est, enc) -> None:
+        from ..overlay import draw_overlay
+
+        with self._lock:
+            reports = self.monitor.reports()
+        out = draw_overlay(rgb, self.estimator.robot, self.camera, est.q, enc, reports, est.points, est.kept,
+                           status_text=f"{self.model_name}  dropped {self.counts['dropped']}")
+        m = Image()
+        m.header = img.header
+        m.height, m.width = out.shape[:2]
+        m.encoding, m.is_bigendian, m.step = "rgb8", 0, out.shape[1] * 3
+        m.data = byte_array(out)
+        self._debug_pub.publish(m)
+
+    # --- diagnostics ----------------------------------------------------------------------
+    def _on_timer(self) -> None:
+        self._maybe_publish_diagnostics()
+
+    def _maybe_publish_diagnostics(self) -> None:
+        """Publish /diagnostics when a level changed or the period is over (in order: under the lock)."""
+        now = time.monotonic()
+        with self._lock:
+            statuses = self.build_statuses(now)
+            levels = tuple(s.level for s in statuses)
+            if levels == self._last_published_levels and now - self._last_diag_time < self._diag_period:
+                return
+            self._last_published_levels = levels
+            self._last_diag_time = now
+            arr = DiagnosticArray()
+            arr.header.stamp = self.get_clock().now().to_msg()
+            arr.status = statuses
+            self._diag_pub.publish(arr)
+
+    def _status(self, name: str, level: Level, message: str, values: list[tuple[str, str]]) -> DiagnosticStatus:
+        s = DiagnosticStatus()
+        s.level = LEVEL_BYTES[level]
+        s.name = f"{self.get_name()}: {name}"
+        s.message = message
+        s.hardware_id = str(self.params["hardware_id"])
+        s.values = [KeyValue(key=k, value=v) for k, v in values]
+        return s
+
+    def build_statuses(self, now: float) -> list[DiagnosticStatus]:
+        """The current statuses: one per joint, then the pipeline (call with the lock held)."""
+        image_age = None if self._last_image_arrival is None else now - self._last_image_arrival
+        images_stale = image_age is None or image_age > float(self.params["image_timeout_s"])
+        enc_age = self.buffer.age(now) if self.buffer is not None else math.inf
+        enc_stale = self.buffer is None or self.buffer.is_stale(now)
+        # --- joints
+        joint_statuses = []
+        reports = self.monitor.reports() if self.monitor is not None else \
+            [JointReport(n, Level.STALE, "") for n in self.joint_names]
+        for name, r in zip(self.joint_names, reports, strict=True):
+            if not self.ready:
+                level, msg = Level.STALE, f"no estimate: the pipeline is not running ({self.setup_error})"
+            elif images_stale:
+                level, msg = Level.STALE, ("no image received yet" if image_age is None else
+                                           f"no images for {image_age:.1f} s")
+            elif enc_stale:
+                level, msg = Level.STALE, ("no encoder data (joint_states) received yet" if not math.isfinite(enc_age)
+                                           else f"no encoder data (joint_states) for {enc_age:.1f} s")
+            else:
+                level, msg = r.level, r.message
+            values = [("encoder (deg)", _deg(r.encoder)), ("estimate (deg)", _deg(r.estimate)),
+                      ("discrepancy (deg)", _deg(r.discrepancy)), ("warn threshold (deg)", _deg(r.warn)),
+                      ("error threshold (deg)", _deg(r.error)), ("confidence", _num(r.confidence, 3)),
+                      ("min confidence", _num(self.monitor.config.min_confidence if self.monitor else math.nan, 3)),
+                      ("checked", "true" if r.checked else "false"),
+                      ("image stamp (s)", _num(self._last_image_stamp, 6))]
+            joint_statuses.append(self._status(name, level, msg, values))
+        # --- pipeline
+        problems = self._active_problems(now)
+        if not self.ready:
+            level, msg = Level.ERROR, f"not estimating: {self.setup_error}"
+        elif images_stale:
+            topic = self._image_sub.topic_name
+            level, msg = Level.STALE, (f"no image received yet on {topic}" if image_age is None
+                                       else f"no images on {topic} for {image_age:.1f} s")
+        elif enc_stale:
+            level, msg = Level.WARN, f"no encoder data on {self._joint_sub.topic_name}: estimating, not comparing"
+        elif problems:
+            level, msg = Level.WARN, problems[0][1].message
+        else:
+            level, msg = Level.OK, f"running at {self._proc_rate.rate(now):.1f} Hz"
+        values = [("model", self.model_name or "none"), ("model path", self.model_path or "injected"),
+                  ("image topic", self._image_sub.topic_name), ("joint_states topic", self._joint_sub.topic_name),
+                  ("image rate (Hz)", _num(self._image_rate.rate(now), 2)),
+                  ("joint_states rate (Hz)", _num(self._joint_rate.rate(now), 2)),
+                  ("processing rate (Hz)", _num(self._proc_rate.rate(now), 2)),
+                  ("latency p50 (ms)", _num(self._latency.percentile(50) * 1e3, 2)),
+                  ("latency p99 (ms)", _num(self._latency.percentile(99) * 1e3, 2)),
+                  ("latency last (ms)", _num(self._latency.last * 1e3, 2))]
+        values += [(f"{s} p50 (ms)", _num(w.percentile(50) * 1e3, 2)) for s, w in self._stage.items()]
+        values += [("frames processed", str(self.counts["processed"])),
+                   ("frames dropped (busy)", str(self.counts["dropped"])),
+                   ("frames lost in transport", str(self.counts["lost"])),
+                   ("images rejected", str(self.counts["images_rejected"])),
+                   ("frames failed", str(self.counts["failed"])),
+                   ("frames not compared", str(self.counts["not_compared"])),
+                   ("joint_states rejected", str(self.buffer.rejected if self.buffer else 0)),
+                   ("last image stamp (s)", _num(self._last_image_stamp, 6))]
+        by_kind: dict[str, list[str]] = {}
+        for k, v in problems:
+            by_kind.setdefault(k, []).append(f"{v.message} (x{v.count})")
+        values += [(f"problem: {k}", "; ".join(msgs)) for k, msgs in by_kind.items()]
+        return joint_statuses + [self._status("pipeline", level, msg, values)]
+
+    # --- shutdown ---------------------------------------------------------------------------
+    def destroy_node(self):
+        with self._wake:
+            self._running = False
+            self._wake.notify_all()
+        if self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=5.0)
+        return super().destroy_node()
+
+
+def _deg(v) -> str:
+    return "nan" if v is None or not np.isfinite(v) else f"{math.degrees(float(v)):.3f}"
+
+
+def _num(v, digits: int) -> str:
+    return "nan" if v is None or not np.isfinite(v) else f"{float(v):.{digits}f}"
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = EstimatorNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,330 @@
+"""Latency of the estimator node: per stage and end to end, under a sustained 30 Hz camera.
+
+A publisher process sends 640x480 rgb8 images at ``--rate`` Hz (stamp = the wall clock at
+publish) and joint states at 100 Hz; this process runs the real ``EstimatorNode`` with the
+given model and records every processed frame.  Reported, p50 and p99 in ms:
+
+* per stage, measured inside the node: decode, preprocess, onnx, fit (the whole
+  ``PoseFitter.fit`` call), publish;
+* the fit split, measured offline on the same images: the pose estimator (eq. 4,
+  ``PoseFitter.estimate``) and the optimizer with refinement (``fit`` minus ``estimate``);
+* end to end: from the image's stamp (publisher's wall clock) to the estimated JointState
+  published (same machine, same clock), so it includes DDS transport;
+* backlog: input and processing rates, frames dropped while busy, and the trend of the
+  end-to-end latency over the run (it must not grow).
+
+    python benchmarks/node_latency.py                       # the shipped model -> benchmarks/results/
+    python benchmarks/node_latency.py --model /tmp/tiny.onnx --out /tmp/bench   # any other model
+
+Results go to ``<out>/node_latency.json`` and ``.md``.  Results in ``benchmarks/results`` are
+for the shipped model only: another model needs an explicit ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import random
+import subprocess
+import sys
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+SHIPPED = ROOT / "models" / "kr6r900sixx.onnx"
+TARGET_P50_MS, TARGET_P99_MS = 20.0, 40.0
+JOINTS = [f"joint_a{i}" for i in range(1, 7)]
+
+
+def load_images(pattern: str | None, n: int = 8) -> list[np.ndarray]:
+    import cv2
+
+    if pattern:
+        files = sorted(glob.glob(pattern))
+        if not files:
+            sys.exit(f"no images match {pattern}")
+        out = []
+        for f in files[:64]:
+            img = cv2.imread(f, cv2.IMREAD_COLOR)
+            if img is None or img.shape[:2] != (480, 640):
+                sys.exit(f"{f}: not a 640x480 image")
+            out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        return out
+    rng = np.random.default_rng(0)
+    base = np.full((480, 640, 3), 110, np.uint8)
+    return [np.clip(base + rng.normal(0, 25, base.shape), 0, 255).astype(np.uint8) for _ in range(n)]
+
+
+# --- the publisher process ----------------------------------------------------------------
+
+def publisher_main(args) -> None:
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image, JointState
+
+    from armpose_ros.image_decode import byte_array
+
+    rclpy.init()
+    node = rclpy.create_node("latency_publisher")
+    ipub = node.create_publisher(Image, "image", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+    jpub = node.create_publisher(JointState, "joint_states", 100)
+    msgs = []
+    for img in load_images(args.images):
+        m = Image()
+        m.height, m.width, m.encoding, m.step, m.is_bigendian = 480, 640, "rgb8", 640 * 3, 0
+        m.header.frame_id = "camera_optical_frame"
+        m.data = byte_array(img)
+        msgs.append(m)
+    deadline = time.monotonic() + 30
+    while (ipub.get_subscription_count() == 0 or jpub.get_subscription_count() == 0) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    js = JointState()
+    js.name = JOINTS
+    js.position = [0.0] * 6
+
+    def stamp(msg):
+        ns = time.time_ns()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 10**9)
+
+    total = args.frames + args.warmup
+    period, jperiod = 1.0 / args.rate, 0.01
+    t0 = time.perf_counter()
+    next_img, next_js, k = t0, t0, 0
+    while k < total:
+        now = time.perf_counter()
+        if now >= next_js:
+            stamp(js)
+            jpub.publish(js)
+            next_js += jperiod
+        if now >= next_img:
+            m = msgs[k % len(msgs)]
+            stamp(m)
+            ipub.publish(m)
+            k += 1
+            next_img = t0 + k * period
+        time.sleep(max(0.0, min(next_img, next_js) - time.perf_counter()))
+    time.sleep(0.5)
+    node.destroy_node()
+    rclpy.shutdown()
+
+
+# --- the node under test --------------------------------------------------------------------
+
+def pct(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def offline_fit_split(onnx_path: Path, images, threads: int, fit_mode: str, n: int = 60) -> dict:
+    """Time PoseFitter.estimate (eq. 4) and PoseFitter.fit on the same clouds, outside the node."""
+    from armpose_ros.estimator import Estimator
+
+    est = Estimator.load(onnx_path, threads=threads, fit_mode=fit_mode)
+    f = est.fitter
+    clouds = [est.runtime(img) for img in images]
+    t_est, t_fit = [], []
+    for k in range(n):
+        P = f.average_views(clouds[k % len(clouds)])
+        t = time.perf_counter()
+        f.estimate(P)
+        t_est.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        f.fit(P)
+        t_fit.append(time.perf_counter() - t)
+    t_est, t_fit = np.array(t_est) * 1e3, np.array(t_fit) * 1e3
+    opt = np.maximum(t_fit - t_est, 0.0)
+    return {"estimator_eq4": {"p50": pct(t_est, 50), "p99": pct(t_est, 99)},
+            "optimizer_and_refine": {"p50": pct(opt, 50), "p99": pct(opt, 99)},
+            "fit_total": {"p50": pct(t_fit, 50), "p99": pct(t_fit, 99)}, "samples": n}
+
+
+def run(args) -> dict:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from armpose_ros.ros.estimator_node import EstimatorNode
+
+    records, lock = [], threading.Lock()
+
+    def hook(rec):
+        # wall clock when the estimate was published (the stamp is the publisher's wall clock)
+        rec["e2e"] = time.time() - (time.monotonic() - rec["published"]) - rec["stamp"]
+        with lock:
+            records.append(rec)
+
+    rclpy.init()
+    params = [Parameter("model_path", value=str(args.model)), Parameter("onnx_threads", value=args.threads),
+              Parameter("fit_mode", value=args.fit_mode), Parameter("image_reliability", value=args.reliability)]
+    node = EstimatorNode(frame_hook=hook, parameter_overrides=params)
+    if not node.ready:
+        sys.exit(f"the node is not ready: {node.setup_error}")
+    subs = None
+    if args.debug_subscriber:
+        from sensor_msgs.msg import Image, PointCloud2
+        subs = rclpy.create_node("latency_debug_listener")
+        subs.create_subscription(Image, "/armpose_estimator/debug_image", lambda m: None, 1)
+        subs.create_subscription(PointCloud2, "/armpose_estimator/points", lambda m: None, 1)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    if subs is not None:
+        ex.add_node(subs)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    cmd = [sys.executable, __file__, "--publisher", "--frames", str(args.frames), "--warmup", str(args.warmup),
+           "--rate", str(args.rate)] + (["--images", args.images] if args.images else [])
+    t_start = time.monotonic()
+    pub = subprocess.run(cmd, env=os.environ.copy(), timeout=args.frames / args.rate * 4 + 120)
+    duration = time.monotonic() - t_start
+    time.sleep(0.5)
+    counts = dict(node.counts)
+    model_name = node.model_name
+    ex.shutdown()
+    th.join(timeout=5)
+    node.destroy_node()
+    if subs is not None:
+        subs.destroy_node()
+    rclpy.shutdown()
+    if pub.returncode != 0:
+        sys.exit(f"publisher failed ({pub.returncode})")
+
+    recs = sorted(records, key=lambda r: r["stamp"])[args.warmup:]  # steady state only
+    if len(recs) < 10:
+        sys.exit(f"only {len(recs)} frames were processed after the warm-up")
+    stages = {}
+    for s in ("decode", "preprocess", "onnx", "fit", "publish"):
+        v = np.array([r["timings"].get(s, np.nan) for r in recs]) * 1e3
+        stages[s] = {"p50": pct(v, 50), "p99": pct(v, 99)}
+    e2e = np.array([r["e2e"] for r in recs]) * 1e3
+    inside = np.array([r["latency"] for r in recs]) * 1e3
+    arr = np.array([r["arrival"] for r in recs])
+    done = np.array([r["done"] for r in recs])
+    third = max(1, len(e2e) // 3)
+    slope = float(np.polyfit(np.arange(len(e2e)), e2e, 1)[0] * 100) if len(e2e) > 2 else float("nan")
+    in_rate = (len(arr) - 1) / (arr[-1] - arr[0]) if len(arr) > 1 else float("nan")
+    out_rate = (len(done) - 1) / (done[-1] - done[0]) if len(done) > 1 else float("nan")
+    first_p50, last_p50 = pct(e2e[:third], 50), pct(e2e[-third:], 50)
+    # a backlog grows by about a frame period per frame it falls behind; allow less than one period per
+    # 100 frames of drift (load noise on a shared machine) and keep the tail within three periods
+    period_ms = 1000.0 / args.rate
+    no_backlog = bool(slope < period_ms and pct(e2e[-third:], 99) < 3 * period_ms)
+    split = offline_fit_split(Path(args.model), load_images(args.images), args.threads, args.fit_mode)
+    sent = args.frames + args.warmup
+    result = {
+        "benchmark": "node_latency",
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "model": {"path": str(args.model), "name": model_name, "shipped": Path(args.model).resolve() == SHIPPED},
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                    "processor": platform.processor() or platform.machine()},
+        "settings": {"frames": args.frames, "warmup": args.warmup, "rate_hz": args.rate, "threads": args.threads,
+                     "fit_mode": args.fit_mode, "image": "640x480 rgb8", "image_qos": args.reliability,
+                     "images": args.images or "synthetic noise", "debug_subscriber": args.debug_subscriber},
+        "stages_ms": stages,
+        "fit_split_ms": split,
+        "node_latency_ms": {"p50": pct(inside, 50), "p99": pct(inside, 99)},
+        "end_to_end_ms": {"p50": pct(e2e, 50), "p99": pct(e2e, 99), "max": float(e2e.max())},
+        "sustained": {"sent": sent, "processed": counts["processed"], "dropped_busy": counts["dropped"],
+                      "lost_in_transport": sent - counts["processed"] - counts["dropped"] - counts["images_rejected"],
+                      "lost_reported_by_dds": counts["lost"],
+                      "input_rate_hz": in_rate, "processing_rate_hz": out_rate, "duration_s": duration,
+                      "e2e_p50_first_third_ms": first_p50, "e2e_p50_last_third_ms": last_p50,
+                      "e2e_trend_ms_per_100_frames": slope,
+                      "node_latency_p50_first_third_ms": pct(inside[:third], 50),
+                      "node_latency_p50_last_third_ms": pct(inside[-third:], 50),
+                      "no_growing_backlog": no_backlog},
+        "targets": {"e2e_p50_ms": TARGET_P50_MS, "e2e_p99_ms": TARGET_P99_MS,
+                    "p50_met": bool(pct(e2e, 50) <= TARGET_P50_MS), "p99_met": bool(pct(e2e, 99) <= TARGET_P99_MS)},
+    }
+    return result
+
+
+def markdown(r: dict) -> str:
+    s, t, sus = r["stages_ms"], r["targets"], r["sustained"]
+    fs = r["fit_split_ms"]
+    lines = [
+        "# Estimator node latency",
+        "",
+        f"Model `{r['model']['name']}` ({r['model']['path']}"
+        f"{'' if r['model']['shipped'] else ', NOT the shipped model'}),"
+        f" {r['settings']['frames']} frames of {r['settings']['image']} at {r['settings']['rate_hz']} Hz"
+        f" ({r['settings']['images']}), onnxruntime threads {r['settings']['threads']}, fit mode"
+        f" `{r['settings']['fit_mode']}`; {r['machine']['cpus']} CPUs, {r['machine']['platform']}; {r['date']}.",
+        "",
+        "| stage | p50 (ms) | p99 (ms) |",
+        "|---|---:|---:|",
+    ]
+    for k in ("decode", "preprocess", "onnx"):
+        lines.append(f"| {k} | {s[k]['p50']:.2f} | {s[k]['p99']:.2f} |")
+    lines.append(f"| fit, total in the node | {s['fit']['p50']:.2f} | {s['fit']['p99']:.2f} |")
+    lines.append(f"| &nbsp;&nbsp;pose estimator, eq. 4 (offline) | {fs['estimator_eq4']['p50']:.2f} | "
+                 f"{fs['estimator_eq4']['p99']:.2f} |")
+    lines.append(f"| &nbsp;&nbsp;optimizer + refinement (offline) | {fs['optimizer_and_refine']['p50']:.2f} | "
+                 f"{fs['optimizer_and_refine']['p99']:.2f} |")
+    lines.append(f"| publish | {s['publish']['p50']:.2f} | {s['publish']['p99']:.2f} |")
+    n = r["node_latency_ms"]
+    lines.append(f"| node, arrival to published | {n['p50']:.2f} | {n['p99']:.2f} |")
+    e = r["end_to_end_ms"]
+    lines.append(f"| **end to end**, stamp to published | **{e['p50']:.2f}** | **{e['p99']:.2f}** |")
+    lines += [
+        "",
+        f"Targets: end-to-end p50 <= {t['e2e_p50_ms']:.0f} ms: **{'met' if t['p50_met'] else 'NOT met'}**; "
+        f"p99 <= {t['e2e_p99_ms']:.0f} ms: **{'met' if t['p99_met'] else 'NOT met'}**.",
+        "",
+        f"Sustained input: {sus['sent']} images sent, {sus['processed']} processed, {sus['dropped_busy']} dropped "
+        f"while busy, {sus['lost_in_transport']} lost in transport ({r['settings']['image_qos']} QoS); input "
+        f"{sus['input_rate_hz']:.1f} Hz, processed {sus['processing_rate_hz']:.1f} Hz. End-to-end p50 "
+        f"{sus['e2e_p50_first_third_ms']:.2f} ms in the first third, {sus['e2e_p50_last_third_ms']:.2f} ms in the "
+        f"last (trend {sus['e2e_trend_ms_per_100_frames']:+.2f} ms per 100 frames; in the node "
+        f"{sus['node_latency_p50_first_third_ms']:.2f} -> {sus['node_latency_p50_last_third_ms']:.2f} ms): "
+        f"**{'no growing backlog' if sus['no_growing_backlog'] else 'BACKLOG GROWS'}** (criterion: trend below one "
+        f"frame period per 100 frames, last-third p99 below three periods).",
+        "",
+        "Reproduce: `python benchmarks/node_latency.py` (see its docstring).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default=str(SHIPPED), help="ONNX model (its .json beside it)")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--warmup", type=int, default=30)
+    ap.add_argument("--rate", type=float, default=30.0)
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
+    ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
+                    help="the node's image subscription QoS (its image_reliability parameter)")
+    ap.add_argument("--images", default=None, help="glob of 640x480 images to cycle (default: synthetic)")
+    ap.add_argument("--debug-subscriber", action="store_true", help="also subscribe ~/debug_image and ~/points")
+    ap.add_argument("--out", default=None, help="output folder (default benchmarks/results, shipped model only)")
+    ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.publisher:
+        return publisher_main(args)
+    if args.frames < 300 and args.out is None:
+        sys.exit("the committed benchmark uses at least 300 frames")
+    model = Path(args.model)
+    if not model.is_file():
+        sys.exit(f"model not found: {model}")
+    if args.out is None and model.resolve() != SHIPPED:
+        sys.exit("benchmarks/results holds the shipped model's figures: pass --out for another model")
+    out = Path(args.out) if args.out else ROOT / "benchmarks" / "results"
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    result = run(args)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "node_latency.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / "node_latency.md").write_text(markdown(result))
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()

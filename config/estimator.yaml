@@ -1,0 +1,49 @@
+# Parameters of the armpose_ros estimator node (ros2 run armpose_ros estimator).
+# Load with:  ros2 run armpose_ros estimator --ros-args --params-file <share>/config/estimator.yaml
+# or through launch/estimator.launch.py.  All parameters are read once at start-up.
+armpose_estimator:
+  ros__parameters:
+    # Model and camera. Empty: the installed share folder's models/kr6r900sixx.onnx
+    # (its .json metadata beside it) and config/camera.yaml, else the source tree's.
+    model_path: ""
+    camera_config: ""
+    robot_name: kuka_kr6r900sixx        # the model metadata must be for this robot ("" = no check)
+    # The robot's joints (the model's order): the names published on ~/joint_states.
+    joint_names: [joint_a1, joint_a2, joint_a3, joint_a4, joint_a5, joint_a6]
+    # The same joints' names in the incoming joint_states (same order); e.g. a prefixed
+    # driver: [kr6_joint_a1, ...]. Other joints in the message are ignored.
+    encoder_joint_names: [joint_a1, joint_a2, joint_a3, joint_a4, joint_a5, joint_a6]
+    base_frame: base_link
+    hardware_id: kuka_kr6r900sixx
+
+    # Pairing images with encoder data by header.stamp.
+    sync_tolerance_s: 0.05              # max distance (s) of the encoder samples used from an image stamp
+    sync_wait_s: 0.02                   # wait this long for an encoder sample newer than the image stamp
+    encoder_history_s: 2.0
+
+    # Fault thresholds per joint (a1..a6), on |wrap(estimate - encoder)| in degrees.
+    # PROVISIONAL: to be derived from the shipped model's measured per-joint error once the
+    # model evaluation exists (a few times its per-joint RMSE). Joint 6 is the hardest to see.
+    warn_threshold_deg: [3.0, 3.0, 4.0, 6.0, 6.0, 12.0]
+    error_threshold_deg: [6.0, 6.0, 8.0, 12.0, 12.0, 25.0]
+    persistence_s: 0.5                  # exceeded this long (image-stamp time) before a level is raised
+    clear_fraction: 0.7                 # hysteresis: clears below 0.7 x threshold ...
+    clear_time_s: 1.0                   # ... held this long
+    min_confidence: 0.5                 # below: "cannot be checked now (low confidence)", never ERROR
+
+    # Diagnostics.
+    diagnostics_period_s: 1.0           # and at once on every level change
+    encoder_timeout_s: 1.0              # no joint_states this long: joint statuses STALE
+    image_timeout_s: 2.0                # no images this long: STALE
+    input_problem_hold_s: 5.0           # a bad input keeps the pipeline status at WARN this long
+
+    # Runtime.
+    onnx_threads: 2
+    fit_mode: refine                    # paper | refine
+    # reliable | best_effort. A reliable subscription needs a reliable publisher (image_transport's
+    # default); best_effort matches any publisher, but Fast DDS with its default configuration loses
+    # most 640x480 frames over best effort (larger than its shared-memory segment, they go through
+    # fragmented UDP). The pipeline status reports incompatible QoS and frames lost in transport.
+    image_reliability: reliable
+    publish_debug_image: true           # ~/debug_image, drawn only while someone subscribes
+    publish_points: true                # ~/points, built only while someone subscribes

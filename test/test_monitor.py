@@ -1,0 +1,224 @@
+"""FaultMonitor: offset, slow drift, stuck encoder, noise bursts, dropout, low confidence, hysteresis."""
+import numpy as np
+import pytest
+
+from armpose_ros.monitor import LOW_CONFIDENCE, FaultMonitor, Level, MonitorConfig, RateMeter, Window
+
+J = tuple(f"joint_a{i}" for i in range(1, 7))
+WARN = (3.0, 3.0, 4.0, 6.0, 6.0, 12.0)
+ERROR = (6.0, 6.0, 8.0, 12.0, 12.0, 25.0)
+DT = 1 / 30
+
+
+def monitor(**kw):
+    cfg = dict(persistence_s=0.5, clear_fraction=0.7, clear_time_s=1.0, min_confidence=0.5, stale_after_s=2.0)
+    cfg.update(kw)
+    return FaultMonitor(MonitorConfig(J, WARN, ERROR, **cfg))
+
+
+def motion(t):
+    """A smooth arm motion (rad), all joints moving."""
+    return np.radians([30 * np.sin(0.5 * t), -40 + 20 * np.sin(0.7 * t), 30 + 15 * np.cos(0.4 * t),
+                       60 * np.sin(0.3 * t), 40 * np.sin(0.6 * t), 170 * np.sin(0.2 * t)])
+
+
+def run(mon, T, encoder, confidence=None, estimate=motion):
+    """Feed frames at 30 Hz for T seconds; returns times (N,) and levels (N, 6)."""
+    ts = np.arange(0.0, T, DT)
+    levels = []
+    for t in ts:
+        enc = encoder(t)
+        conf = np.ones(6) if confidence is None else confidence(t)
+        levels.append([r.level for r in mon.update(t, estimate(t), conf, enc)])
+    return ts, np.array(levels)
+
+
+def first(ts, mask):
+    idx = np.flatnonzero(mask)
+    return ts[idx[0]] if idx.size else None
+
+
+def test_constant_offset_raises_error_on_that_joint_only_after_persistence_and_clears():
+    mon = monitor()
+
+    def enc(t):
+        q = motion(t)
+        if 2.0 <= t < 5.0:
+            q[2] += np.radians(10.0)
+        return q
+
+    ts, lv = run(mon, 9.0, enc)
+    others = np.delete(lv, 2, axis=1)
+    assert (others == Level.OK).all()
+    t_err = first(ts, lv[:, 2] == Level.ERROR)
+    assert 2.0 + 0.5 <= t_err <= 2.0 + 0.5 + 2 * DT
+    assert first(ts, lv[:, 2] == Level.WARN) is None  # 10 deg exceeds both thresholds at once
+    t_ok = first(ts, (ts > 5.0) & (lv[:, 2] == Level.OK))
+    assert 5.0 + 1.0 <= t_ok <= 5.0 + 1.0 + 2 * DT
+    assert (lv[(ts >= 2.5 + 2 * DT) & (ts < 6.0), 2] == Level.ERROR).all()
+    r = mon.reports()[2]
+    assert r.checked and r.level == Level.OK and np.degrees(r.discrepancy) < 1e-6
+
+
+def test_slow_drift_warns_then_errors():
+    mon = monitor()
+
+    def enc(t):  # encoder a2 drifts at 1 deg/s
+        q = motion(t)
+        q[1] += np.radians(1.0 * t)
+        return q
+
+    ts, lv = run(mon, 8.0, enc)
+    t_warn = first(ts, lv[:, 1] >= Level.WARN)
+    t_err = first(ts, lv[:, 1] == Level.ERROR)
+    assert 3.5 <= t_warn <= 3.5 + 2 * DT
+    assert 6.5 <= t_err <= 6.5 + 2 * DT
+    assert (np.delete(lv, 1, axis=1) == Level.OK).all()
+
+
+def test_stuck_encoder_while_the_arm_moves():
+    mon = monitor()
+    stuck = motion(1.0)[0]
+
+    def enc(t):
+        q = motion(t)
+        if t >= 1.0:
+            q[0] = stuck
+        return q
+
+    ts, lv = run(mon, 6.0, enc)
+    # a1 moves at up to 15 deg/s: the stuck reading leaves the 6 deg band soon after t = 1
+    t_err = first(ts, lv[:, 0] == Level.ERROR)
+    assert t_err is not None and 1.5 < t_err < 3.0
+    assert (lv[ts < 1.4, 0] == Level.OK).all()
+    assert (np.delete(lv, 0, axis=1) == Level.OK).all()
+
+
+def test_noise_bursts_shorter_than_the_persistence_do_not_alarm():
+    mon = monitor()
+    rng = np.random.default_rng(0)
+
+    def enc(t):
+        q = motion(t) + np.radians(rng.normal(0, 0.5, 6))  # 0.5 deg encoder/estimate noise
+        if (t % 1.0) < 0.3:  # 30 deg glitches of 0.3 s every second on a4
+            q[3] += np.radians(30.0)
+        return q
+
+    ts, lv = run(mon, 6.0, enc)
+    assert (lv == Level.OK).all()
+
+
+def test_dropout_keeps_the_level_then_goes_stale_and_recovers():
+    mon = monitor(stale_after_s=1.0)
+
+    def enc(t):
+        if 1.0 <= t < 1.5 or 4.0 <= t < 6.0:
+            return None  # no encoder data at these image stamps
+        q = motion(t)
+        if t >= 3.0:
+            q[4] += np.radians(20.0)
+        return q
+
+    ts, lv = run(mon, 8.0, enc)
+    assert (lv[ts < 3.5] == Level.OK).all()  # a short dropout: no false alarm
+    assert (lv[(ts >= 3.6) & (ts < 5.0), 4] == Level.ERROR).all()  # raised, kept through the dropout start
+    stale = lv[(ts >= 5.1) & (ts < 6.0)]
+    assert (stale == Level.STALE).all()  # > stale_after_s without a comparison: all joints STALE
+    assert (lv[ts >= 6.0, 4] == Level.ERROR).all() and (np.delete(lv[ts >= 6.0], 4, axis=1) == Level.OK).all()
+    mon2 = monitor()
+    rep = mon2.update(0.0, motion(0), np.ones(6), None)
+    assert all(r.level == Level.OK and "no encoder value" in r.message and not r.checked for r in rep)
+
+
+def test_nan_encoder_value_on_one_joint_is_not_compared():
+    mon = monitor()
+    enc = motion(0.0)
+    enc[5] = np.nan
+    rep = mon.update(0.0, motion(0.0), np.ones(6), enc)
+    assert [r.checked for r in rep] == [True] * 5 + [False]
+    assert "not compared" in rep[5].message and rep[5].level == Level.OK
+
+
+def test_low_confidence_never_alarms_and_says_so():
+    mon = monitor()
+
+    def enc(t):
+        q = motion(t)
+        q[4] += np.radians(30.0)  # a5 disagrees badly, but the camera cannot see it until t = 3
+        return q
+
+    def conf(t):
+        c = np.ones(6)
+        c[4] = 0.2 if t < 3.0 else 0.9
+        return c
+
+    ts = np.arange(0.0, 5.0, DT)
+    reps = [mon.update(t, motion(t), conf(t), enc(t)) for t in ts]
+    low = [r[4] for r, t in zip(reps, ts, strict=True) if t < 3.0]
+    assert all(r.level == Level.OK and r.message == LOW_CONFIDENCE and not r.checked for r in low)
+    assert all(np.isfinite(r.discrepancy) for r in low)  # still reported, just not judged
+    lv = np.array([r[4].level for r in reps])
+    t_err = first(ts, lv == Level.ERROR)
+    assert 3.5 <= t_err <= 3.5 + 2 * DT  # persistence counts from when it became checkable
+
+
+def test_hysteresis_holds_the_level_between_the_thresholds():
+    mon = monitor(persistence_s=0.2, clear_time_s=0.5)
+    q = np.zeros(6)
+    for k, t in enumerate(np.arange(0.0, 4.0, DT)):
+        d = 9.0 if t < 1.0 else (7.0 if k % 2 else 6.0)  # above 8 first, then between 0.7 x 8 and 8
+        enc = q.copy()
+        enc[2] = np.radians(d)
+        rep = mon.update(t, q, np.ones(6), enc)
+        if t > 0.3:
+            assert rep[2].level == Level.ERROR
+    # below 0.7 x 8 = 5.6 deg but above 0.7 x 4 = 2.8: ERROR clears to WARN after clear_time
+    for t in np.arange(4.0, 5.0, DT):
+        enc = q.copy()
+        enc[2] = np.radians(4.0)
+        lvl = mon.update(t, q, np.ones(6), enc)[2].level
+    assert lvl == Level.WARN
+
+
+def test_wrapped_difference():
+    mon = monitor(persistence_s=0.0)
+    est = np.radians([179.0, 0, 0, 0, 0, -10.0])
+    enc = np.radians([-179.0, 0, 0, 0, 0, 350.0])  # a6 at 350 deg looks like -10 deg
+    rep = mon.update(0.0, est, np.ones(6), enc)
+    assert np.degrees(rep[0].discrepancy) == pytest.approx(2.0)
+    assert np.degrees(rep[5].discrepancy) == pytest.approx(0.0, abs=1e-9)
+    assert all(r.level == Level.OK for r in rep)
+
+
+def test_time_going_backwards_restarts_the_timers():
+    mon = monitor(persistence_s=0.5)
+    enc = np.radians([0, 0, 20.0, 0, 0, 0])
+    for t in np.arange(10.0, 10.4, DT):
+        mon.update(t, np.zeros(6), np.ones(6), enc)
+    rep = mon.update(0.0, np.zeros(6), np.ones(6), enc)  # replay restarted
+    assert rep[2].level == Level.OK
+    for t in np.arange(0.0, 0.6, DT):
+        rep = mon.update(t, np.zeros(6), np.ones(6), enc)
+    assert rep[2].level == Level.ERROR
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="6 values"):
+        MonitorConfig(J, WARN[:5], ERROR)
+    with pytest.raises(ValueError, match="below its ERROR"):
+        MonitorConfig(J, ERROR, WARN)
+    with pytest.raises(ValueError, match="clear_fraction"):
+        MonitorConfig(J, WARN, ERROR, clear_fraction=1.5)
+    assert [r.level for r in monitor().reports()] == [Level.STALE] * 6
+
+
+def test_rate_meter_and_window():
+    rm = RateMeter(window_s=1.0)
+    for k in range(31):
+        rm.tick(k / 30)
+    assert rm.rate(1.0) == pytest.approx(30.0, rel=0.05)
+    assert rm.rate(10.0) == 0.0
+    w = Window(size=10)
+    for v in range(20):
+        w.add(v)
+    assert len(w) == 10 and w.last == 19 and w.percentile(50) == pytest.approx(14.5)
