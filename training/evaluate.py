@@ -1,0 +1,323 @@
+"""Evaluate a shipped model as the paper does, always through the runtime path.
+
+Fresh 640x480 images are rendered with the training randomization from seeds never
+used in training, then go through exactly what the node runs: ``crop_and_resize``
++ normalization (metadata), onnxruntime, the pose estimator and the optimizer.
+
+- the paper's sweep (section V): each joint iterated over its range in 1 degree steps,
+  the others random; per-joint RMSE and the Fig. 9 plots;
+- Table II: per-joint RMSE binned by the visibility of the joint's link
+  (30, 50, 70 % +- 10 % and above 90 %), with counts, beside the paper's values;
+- per-joint MAE, ADD (mean keypoint distance, mm) and ADD-AUC over 0-100 mm;
+- the paper's optimizer and the joint refinement side by side;
+- time per frame of each stage.
+
+    python -m training.evaluate --model models/kr6r900sixx.onnx --out reports
+    python -m training.evaluate --quick ...   # a small variant for CI
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")
+
+import numpy as np  # noqa: E402
+
+from armpose_ros.fitting import PoseFitter  # noqa: E402
+from armpose_ros.inference import PerspectiveGeneratorRuntime  # noqa: E402
+from armpose_ros.kinematics import wrap_angle  # noqa: E402
+
+PAPER_TABLE_II = {  # link: {visibility %: RMSE deg}
+    1: {30: 6.7, 50: 2.7, 70: 2.2}, 2: {30: 10.2, 50: 3.9, 70: 3.1}, 3: {30: 12.2, 50: 6.8, 70: 6.1},
+    4: {30: 41.2, 50: 16.1, 70: 7.4}, 5: {30: 34.1, 50: 10.1, 70: 6.1}, 6: {30: 88.7, 50: 56.7, 70: 22.1},
+}
+BINS = {"30": (0.20, 0.40), "50": (0.40, 0.60), "70": (0.60, 0.80), ">90": (0.90, 1.01)}
+MODES = ("paper", "refine")
+TEST_SEED_BASE = 1_000_003  # training uses small seeds; evaluation seeds are disjoint by construction
+
+
+class TestRenderer:
+    """Renders full 640x480 camera images with the training randomization, at given or random poses."""
+
+    def __init__(self, tool: str, seed: int, config=None):
+        from armpose_ros.paths import data_file
+
+        from .datagen import SampleGenerator, prepare
+        from .randomization import load_config
+
+        cfg = load_config(config or data_file("config", "datagen.yaml"),
+                          {"render": {"width": 640, "height": 480, "crop": "full", "tool": tool}})
+        self.gen = SampleGenerator(prepare(cfg), seed)
+
+    def make(self, index: int, q=None) -> dict:
+        return self.gen.make(index, q=q)
+
+    def close(self):
+        self.gen.close()
+
+
+def sweep_poses(model, rng, step_deg: float = 1.0, checker=None) -> tuple[np.ndarray, np.ndarray]:
+    """For each joint: its range in ``step_deg`` steps, the other joints random (valid poses)."""
+    qs, joint = [], []
+    for j in range(model.dof):
+        for a in np.arange(np.degrees(model.lower[j]), np.degrees(model.upper[j]) + 1e-9, step_deg):
+            for _ in range(50):
+                q = checker.sample_one(rng) if checker is not None else model.random_poses(1, rng)[0]
+                q[j] = np.radians(a)
+                if checker is None or checker.valid(q[None])[0]:
+                    break
+            qs.append(q)
+            joint.append(j)
+    return np.array(qs), np.array(joint)
+
+
+def run_set(runtime, fitters, renderer, indices, qs=None, batch: int = 16, progress=True) -> dict:
+    """Render, infer and fit a set; returns truth, estimates per mode, visibility and timings."""
+    from tqdm import tqdm
+
+    n = len(indices)
+    dof = fitters["paper"].model.dof
+    out = {"q_true": np.zeros((n, dof)), "visibility": np.zeros((n, 7)),
+           "q": {m: np.zeros((n, dof)) for m in fitters}, "confidence": {m: np.zeros((n, dof)) for m in fitters},
+           "t": {"render": [], "preprocess": [], "onnx": [], **{f"fit_{m}": [] for m in fitters}}}
+    q_prev = {m: None for m in fitters}
+    bar = tqdm(total=n, desc="evaluating", disable=not progress, mininterval=5)
+    for b0 in range(0, n, batch):
+        ids = range(b0, min(n, b0 + batch))
+        xs = []
+        for i in ids:
+            t = time.perf_counter()
+            s = renderer.make(int(indices[i]), q=None if qs is None else qs[i])
+            out["t"]["render"].append(time.perf_counter() - t)
+            out["q_true"][i], out["visibility"][i] = s["q"], s["visibility"]
+            t = time.perf_counter()
+            xs.append(runtime.preprocess(s["image"]))
+            out["t"]["preprocess"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        clouds = runtime.run(np.concatenate(xs))
+        out["t"]["onnx"].append((time.perf_counter() - t) / len(xs))
+        for k, i in enumerate(ids):
+            for m, f in fitters.items():
+                t = time.perf_counter()
+                P = f.average_views(clouds[k])
+                r = f.fit(P, q_ref=None)
+                out["t"][f"fit_{m}"].append(time.perf_counter() - t)
+                out["q"][m][i], out["confidence"][m][i] = r.q, r.confidence
+                q_prev[m] = r.q
+        bar.update(len(xs))
+    bar.close()
+    return out
+
+
+def angle_errors(q, q_true) -> np.ndarray:
+    return np.degrees(np.abs(wrap_angle(q - q_true)))
+
+
+def add_metrics(model, P_initial, labels, q, q_true) -> dict:
+    """ADD: mean distance (mm) of the keypoints posed at the estimate and at the truth; AUC over 0-100 mm."""
+    d = np.linalg.norm(model.pose_points(q, P_initial, labels) - model.pose_points(q_true, P_initial, labels),
+                       axis=-1).mean(-1) * 1000
+    th = np.linspace(0, 100, 201)
+    acc = (d[None] <= th[:, None]).mean(1)
+    return {"ADD_mean_mm": float(d.mean()), "ADD_median_mm": float(np.median(d)),
+            "ADD_AUC_0_100mm": float(np.trapezoid(acc, th) / 100.0)}
+
+
+def timing_ms(t: list) -> dict:
+    a = np.asarray(t) * 1000
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
+
+
+def onnx_vs_torch_ms(runtime, ckpt: Path | None, n: int = 50) -> dict:
+    """Per-image latency of onnxruntime (2 threads) and PyTorch eager on the same input."""
+    x = np.random.default_rng(0).normal(size=(1,) + tuple(runtime.session.get_inputs()[0].shape[1:]))
+    x = x.astype(np.float32)
+    res = {}
+    for _ in range(5):
+        runtime.run(x)
+    t = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        runtime.run(x)
+        t.append(time.perf_counter() - t0)
+    res["onnxruntime_ms"] = timing_ms(t)
+    if ckpt is not None and Path(ckpt).is_file():
+        import torch
+
+        from .network import NetConfig, PerspectiveGenerator
+
+        state = torch.load(ckpt, weights_only=False)
+        net = PerspectiveGenerator(NetConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                                for k, v in state["cfg"].items()}))
+        net.load_state_dict(state["net"])
+        net.eval()
+        torch.set_num_threads(2)
+        xt = torch.from_numpy(x)
+        with torch.no_grad():
+            for _ in range(5):
+                net(xt)
+            t = []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                net(xt)
+                t.append(time.perf_counter() - t0)
+        res["torch_eager_fp32_ms"] = timing_ms(t)
+    return res
+
+
+def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: float = 1.0, quick: bool = False,
+             seed: int = TEST_SEED_BASE, progress: bool = True, torch_checkpoint: Path | None = None) -> dict:
+    from .poses import PoseChecker
+
+    runtime = PerspectiveGeneratorRuntime(model_path, threads=2)
+    md = runtime.metadata
+    kp = md.keypoints
+    fitters = {m: PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode=m, allow_unobserved=True)
+               for m in MODES}
+    tool = md.tool.name
+    renderer = TestRenderer(tool, seed)
+    checker = PoseChecker(tool)
+    rng = np.random.default_rng(seed)
+    t_start = time.time()
+    q_sweep, j_sweep = sweep_poses(md.robot, rng, sweep_step, checker)
+    if quick:
+        sel = np.concatenate([np.flatnonzero(j_sweep == j)[::max(1, int(60 / sweep_step))] for j in range(6)])
+        q_sweep, j_sweep = q_sweep[sel], j_sweep[sel]
+    sweep = run_set(runtime, fitters, renderer, np.arange(len(q_sweep)) + 10_000_000, q_sweep, progress=progress)
+    rand = run_set(runtime, fitters, renderer, np.arange(n_random), None, progress=progress)
+    renderer.close()
+
+    report = {"model": model_path.name, "tool": tool, "keypoints": len(kp), "quick": quick, "seed": seed,
+              "n_sweep": int(len(q_sweep)), "n_random": int(n_random), "sweep_step_deg": sweep_step,
+              "modes": {}}
+    for m in MODES:
+        e_sw = angle_errors(sweep["q"][m], sweep["q_true"])
+        e_rd = angle_errors(rand["q"][m], rand["q_true"])
+        sweep_rmse = [float(np.sqrt(np.mean(e_sw[j_sweep == j, j] ** 2))) for j in range(6)]
+        table = {}
+        for link in range(1, 7):
+            vis = rand["visibility"][:, link]
+            table[link] = {}
+            for name, (lo, hi) in BINS.items():
+                sel = (vis >= lo) & (vis < hi)
+                e = e_rd[sel, link - 1]
+                table[link][name] = {"rmse": float(np.sqrt(np.mean(e ** 2))) if sel.any() else None,
+                                     "count": int(sel.sum()), "paper": PAPER_TABLE_II[link].get(int(name))
+                                     if name.isdigit() else None}
+        report["modes"][m] = {
+            "sweep_rmse_deg": sweep_rmse,
+            "random_rmse_deg": np.sqrt((e_rd ** 2).mean(0)).tolist(),
+            "random_mae_deg": e_rd.mean(0).tolist(),
+            "table_II": table,
+            **add_metrics(md.robot, kp.P_initial, kp.labels, rand["q"][m], rand["q_true"]),
+            "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
+        }
+    report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
+    report["onnx_vs_torch"] = onnx_vs_torch_ms(runtime, torch_checkpoint)
+    report["seconds"] = time.time() - t_start
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "evaluation.json").write_text(json.dumps(report, indent=1))
+    plot_fig9(sweep, j_sweep, out_dir / "fig9_sweep.png")
+    (out_dir / "evaluation.md").write_text(markdown(report))
+    np.savez_compressed(out_dir / "evaluation_raw.npz", sweep_q_true=sweep["q_true"], sweep_joint=j_sweep,
+                        **{f"sweep_q_{m}": sweep["q"][m] for m in MODES},
+                        rand_q_true=rand["q_true"], rand_visibility=rand["visibility"],
+                        **{f"rand_q_{m}": rand["q"][m] for m in MODES})
+    return report
+
+
+def plot_fig9(sweep: dict, j_sweep: np.ndarray, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(12, 7.5))
+    for j, ax in enumerate(axes.ravel()):
+        sel = j_sweep == j
+        true = np.degrees(sweep["q_true"][sel, j])
+        for m, c in (("paper", "tab:orange"), ("refine", "tab:blue")):
+            pred = true + np.degrees(wrap_angle(sweep["q"][m][sel, j] - sweep["q_true"][sel, j]))
+            ax.plot(true, pred, ".", ms=2.5, color=c, label=m, alpha=0.7)
+        lim = [true.min(), true.max()]
+        ax.plot(lim, lim, "k-", lw=0.8, label="gradient 1")
+        ax.set_title(f"({'abcdef'[j]}) theta{j + 1}")
+        ax.set_xlabel("expected (deg)")
+        ax.set_ylabel("predicted (deg)")
+        ax.grid(True, alpha=0.3)
+    axes[0, 0].legend(loc="upper left", fontsize=8)
+    fig.suptitle("Fig. 9: predicted against expected joint angles (sweep, 1 deg steps, others random)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+
+
+def _f(v, nd=1):
+    return "–" if v is None else f"{v:.{nd}f}"
+
+
+def markdown(r: dict) -> str:
+    lines = [f"# Evaluation of `{r['model']}`", "",
+             f"Tool `{r['tool']}`, {r['keypoints']} keypoints; {r['n_sweep']} sweep images "
+             f"({r['sweep_step_deg']} deg steps) and {r['n_random']} random images, 640x480, rendered fresh with the "
+             f"training randomization from evaluation seeds (base {r['seed']}) never used in training; every image "
+             "went through the runtime path (crop + resize, onnxruntime, pose estimator, optimizer)."
+             + (" **Quick variant (CI): small sample, figures are not meaningful.**" if r["quick"] else ""), ""]
+    lines += ["## Per-joint RMSE (deg)", "", "| set | mode | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---|" + "---:|" * 6]
+    for m in MODES:
+        mm = r["modes"][m]
+        lines.append(f"| sweep | {m} | " + " | ".join(_f(v, 2) for v in mm["sweep_rmse_deg"]) + " |")
+        lines.append(f"| random | {m} | " + " | ".join(_f(v, 2) for v in mm["random_rmse_deg"]) + " |")
+        lines.append(f"| random MAE | {m} | " + " | ".join(_f(v, 2) for v in mm["random_mae_deg"]) + " |")
+    lines += ["", "![Fig. 9](fig9_sweep.png)", ""]
+    lines += ["## Table II: RMSE (deg) by visibility of the joint's link", "",
+              "Bins: 30 = [20, 40) %, 50 = [40, 60) %, 70 = [60, 80) %, >90 = [90, 100] %. Cells: ours (count) "
+              "/ paper.", "", "| link | mode | 30 % | 50 % | 70 % | >90 % |", "|---|---|---|---|---|---|"]
+    for link in range(1, 7):
+        for m in MODES:
+            t = r["modes"][m]["table_II"][str(link)] if str(link) in r["modes"][m]["table_II"] else \
+                r["modes"][m]["table_II"][link]
+            cells = []
+            for name in BINS:
+                c = t[name]
+                cells.append(f"{_f(c['rmse'])} ({c['count']})" + (f" / {c['paper']}" if c["paper"] else ""))
+            lines.append(f"| {link} | {m} | " + " | ".join(cells) + " |")
+    lines += ["", "## ADD (keypoints posed at the estimate vs the truth)", "", "| mode | mean (mm) | median (mm) | "
+              "AUC 0-100 mm |", "|---|---:|---:|---:|"]
+    for m in MODES:
+        mm = r["modes"][m]
+        lines.append(f"| {m} | {mm['ADD_mean_mm']:.1f} | {mm['ADD_median_mm']:.1f} | {mm['ADD_AUC_0_100mm']:.3f} |")
+    lines += ["", "## Time per frame (ms)", "", "| stage | p50 | p99 |", "|---|---:|---:|"]
+    for k, v in r["timing_ms"].items():
+        lines.append(f"| {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
+    for k, v in r["onnx_vs_torch"].items():
+        lines.append(f"| network, batch 1: {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped one)")
+    p.add_argument("--out", type=Path, default=Path("reports"))
+    p.add_argument("--random", type=int, default=6000, help="random test images (Table II, MAE, ADD)")
+    p.add_argument("--step", type=float, default=1.0, help="sweep step (deg)")
+    p.add_argument("--quick", action="store_true", help="small variant for CI (60 deg sweep steps, 40 random)")
+    p.add_argument("--seed", type=int, default=TEST_SEED_BASE)
+    p.add_argument("--torch-checkpoint", type=Path, default=None, help="the .pt of the same network, for timing")
+    a = p.parse_args(argv)
+    from armpose_ros.paths import data_file
+
+    model = a.model or data_file("models", "kr6r900sixx.onnx")
+    n = 40 if a.quick else a.random
+    r = evaluate(model, a.out, n, a.step, a.quick, a.seed, torch_checkpoint=a.torch_checkpoint)
+    print(markdown(r))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,300 @@
+"""Train the perspective generator on rendered shards, on the CPU.
+
+Fast on this machine: the whole dataset lives in memory as uint8, batches are
+augmented with torch ops in the training process, and the forward/backward pass
+runs in bfloat16 autocast (AMX) with channels_last.  Targets are ``P_ref`` at
+the n viewpoints, computed once from the stored joint angles by kinematics.
+
+    python -m training.train --data data/train --out runs/kr6 --epochs 20
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from armpose_ros.viewpoints import to_viewpoints
+
+from .network import NetConfig, PerspectiveGenerator, count_parameters
+
+MEAN = (0.485, 0.456, 0.406)
+STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 20
+    batch: int = 64
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.05
+    seed: int = 0
+    threads: int = 2
+    augment: bool = True
+    time_budget_min: float = 0.0  # > 0: train for this many minutes; the learning-rate schedule runs on time
+
+
+def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
+    """``P_ref`` at each viewpoint, (N, n, m, 3) float32, from joint angles by eq. (2)-(3)."""
+    out = np.empty((len(q), len(T_V), len(P_initial), 3), np.float32)
+    for i in range(0, len(q), chunk):
+        out[i:i + chunk] = to_viewpoints(model.pose_points(q[i:i + chunk], P_initial, labels), T_V)
+    return out
+
+
+def augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """On-the-fly augmentation of a float batch in [0, 1], (B, 3, H, W), on top of the rendered randomization."""
+    B, _, H, W = x.shape
+    r = lambda *s: torch.rand(*s, generator=g)  # noqa: E731
+    # colour: brightness, contrast, saturation, per-channel gain
+    gray = x.mean(1, keepdim=True)
+    x = gray + (x - gray) * (0.6 + 0.8 * r(B, 1, 1, 1))
+    mean = x.mean((1, 2, 3), keepdim=True)
+    x = mean + (x - mean) * (0.7 + 0.6 * r(B, 1, 1, 1))
+    x = x * (0.75 + 0.5 * r(B, 1, 1, 1)) * (0.9 + 0.2 * r(B, 3, 1, 1))
+    # small shift and scale (calibration error the renderer's jitter does not cover)
+    theta = torch.zeros(B, 2, 3)
+    s = 1 + 0.03 * (2 * r(B) - 1)
+    theta[:, 0, 0] = s
+    theta[:, 1, 1] = s
+    theta[:, :, 2] = (2 * r(B, 2) - 1) * (2.0 * 2 / W)  # +-2 px
+    grid = F.affine_grid(theta, x.shape, align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    # cutout: a random rectangle of random colour in half of the images (occlusions)
+    for b in torch.nonzero(r(B) < 0.5).flatten().tolist():
+        h, w = int(4 + r(1) * H * 0.3), int(4 + r(1) * W * 0.3)
+        y0, x0 = int(r(1) * (H - h)), int(r(1) * (W - w))
+        x[b, :, y0:y0 + h, x0:x0 + w] = r(3, 1, 1)
+    x = x + torch.randn(x.shape, generator=g) * (0.03 * r(B, 1, 1, 1))
+    return x.clamp_(0, 1)
+
+
+def to_input(images_u8: torch.Tensor) -> torch.Tensor:
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float in [0, 1], channels_last."""
+    return images_u8.permute(0, 3, 1, 2).float().div_(255).contiguous(memory_format=torch.channels_last)
+
+
+def normalize(x: torch.Tensor) -> torch.Tensor:
+    m = torch.tensor(MEAN).view(1, 3, 1, 1)
+    s = torch.tensor(STD).view(1, 3, 1, 1)
+    return (x - m) / s
+
+
+def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
+          resume: bool = False, log=print) -> PerspectiveGenerator:
+    from tqdm import tqdm
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    N = len(images)
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(N)
+    n_val = max(1, int(N * cfg.val_fraction))
+    val_idx, train_idx = np.sort(perm[:n_val]), perm[n_val:]
+    imgs = torch.from_numpy(images)
+    tgt = torch.from_numpy(targets)
+    mean = tgt[train_idx].mean(0)
+    std = tgt[train_idx].std(0).clamp_min(1e-3)
+    net = PerspectiveGenerator(net_cfg, mean, std).to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = len(train_idx) // cfg.batch
+    total = steps_per_epoch * cfg.epochs
+    # warm-up then cosine decay, on the fraction of the run done: steps, or wall time with a time budget
+    budget_s = cfg.time_budget_min * 60.0
+    elapsed_before = 0.0
+    sched = Schedule(cfg.lr)
+    start_epoch, best = 0, math.inf
+    ckpt = out_dir / "last.pt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, weights_only=False)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        start_epoch, best = state["epoch"] + 1, state["best"]
+        elapsed_before = state.get("elapsed_s", 0.0)
+        log(f"resumed from {ckpt} at epoch {start_epoch}")
+    log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val images; "
+        f"{steps_per_epoch} steps per epoch")
+    csv_path = out_dir / "log.csv"
+    new_csv = not (resume and csv_path.is_file())
+    g = torch.Generator().manual_seed(cfg.seed + start_epoch)
+    t_start = time.time() - elapsed_before
+    step_count = start_epoch * steps_per_epoch
+    max_epochs = cfg.epochs if not budget_s else 10_000
+    done = False
+    for epoch in range(start_epoch, max_epochs):
+        net.train()
+        order = torch.from_numpy(rng.permutation(train_idx))
+        t0, running = time.time(), 0.0
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, mininterval=5)
+        for step in bar:
+            b = order[step * cfg.batch:(step + 1) * cfg.batch]
+            x = to_input(imgs[b])
+            if cfg.augment:
+                x = augment(x, g)
+            y = tgt[b]
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                pred_n = net.forward_normalized(normalize(x))
+            pred = pred_n.float() * net.out_std + net.out_mean
+            loss = F.smooth_l1_loss(pred, y, beta=0.01)  # metres; L1 beyond 1 cm
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            frac = (time.time() - t_start) / budget_s if budget_s else step_count / total
+            sched.apply(opt, frac)
+            opt.step()
+            step_count += 1
+            running += loss.item()
+            if frac >= 1.0:
+                done = True
+                break
+            if step % 20 == 0:
+                bar.set_postfix(loss=f"{running / (step + 1) * 1000:.1f}mm")
+        dt = time.time() - t0
+        n_steps = step + 1
+        val_mm = evaluate(net, imgs[val_idx], tgt[val_idx]) * 1000
+        row = {"epoch": epoch + 1, "train_loss_mm": running / n_steps * 1000, "val_error_mm": val_mm,
+               "lr": opt.param_groups[0]["lr"], "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt,
+               "elapsed_min": (time.time() - t_start) / 60}
+        with csv_path.open("a" if not new_csv or epoch > start_epoch else "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new_csv and epoch == start_epoch:
+                w.writeheader()
+            w.writerow(row)
+        log(f"epoch {epoch + 1}: train {row['train_loss_mm']:.1f} mm, val {val_mm:.1f} mm mean point error, "
+            f"{row['img_per_s']:.0f} img/s")
+        if val_mm < best:
+            best = val_mm
+            torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict()}, out_dir / "best.pt")
+        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "best": best,
+                    "elapsed_s": time.time() - t_start, "cfg": net_cfg.to_dict()}, ckpt)
+        plot_curves(csv_path, out_dir / "curves.png")
+        if done:
+            log(f"schedule finished after epoch {epoch + 1} ({(time.time() - t_start) / 60:.1f} min)")
+            break
+    state = torch.load(out_dir / "best.pt", weights_only=False)
+    net.load_state_dict(state["net"])
+    return net.eval()
+
+
+class Schedule:
+    """Learning rate from the fraction of the run done: linear warm-up (5 %), then cosine to 1 % of the peak."""
+
+    def __init__(self, peak: float, warmup: float = 0.05, floor: float = 0.01):
+        self.peak, self.warmup, self.floor = peak, warmup, floor
+
+    def lr(self, frac: float) -> float:
+        frac = min(max(frac, 0.0), 1.0)
+        if frac < self.warmup:
+            return self.peak * (0.1 + 0.9 * frac / self.warmup)
+        c = 0.5 * (1 + math.cos(math.pi * (frac - self.warmup) / (1 - self.warmup)))
+        return self.peak * (self.floor + (1 - self.floor) * c)
+
+    def apply(self, opt, frac: float) -> None:
+        for gr in opt.param_groups:
+            gr["lr"] = self.lr(frac)
+
+
+@torch.no_grad()
+def evaluate(net: PerspectiveGenerator, images: torch.Tensor, targets: torch.Tensor, batch: int = 256) -> float:
+    """Mean point distance (m) over a set."""
+    net.eval()
+    err, n = 0.0, 0
+    for i in range(0, len(images), batch):
+        x = normalize(to_input(images[i:i + batch]))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            p = net.forward_normalized(x)
+        p = p.float() * net.out_std + net.out_mean
+        err += (p - targets[i:i + batch]).norm(dim=-1).mean((1, 2)).sum().item()
+        n += len(x)
+    return err / n
+
+
+def plot_curves(csv_path: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(csv_path.open()))
+    if not rows:
+        return
+    ep = [int(r["epoch"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(ep, [float(r["train_loss_mm"]) for r in rows], label="train loss (smooth L1, mm)")
+    ax.plot(ep, [float(r["val_error_mm"]) for r in rows], label="validation mean point error (mm)")
+    ax.set_xlabel("epoch")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, type=Path, help="dataset folder written by training.datagen")
+    p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, log.csv, curves.png")
+    p.add_argument("--keypoints", type=Path, help="keypoint selection JSON (default: models/keypoints_<tool>.json)")
+    p.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+    p.add_argument("--batch", type=int, default=TrainConfig.batch)
+    p.add_argument("--lr", type=float, default=TrainConfig.lr)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--time-budget-min", type=float, default=0.0)
+    p.add_argument("--resume", action="store_true")
+    a = p.parse_args(argv)
+    images, q, info = load_training_arrays(a.data)
+    net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
+    targets = compute_targets(model, T_V, P_initial, labels, q)
+    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
+                      time_budget_min=a.time_budget_min)
+    t = time.time()
+    train(images, targets, net_cfg, cfg, a.out, resume=a.resume)
+    (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
+                                                       "net": net_cfg.to_dict(), "data": str(a.data)}, indent=1))
+
+
+def load_training_arrays(root) -> tuple[np.ndarray, np.ndarray, dict]:
+    """All images (N, H, W, 3) uint8 and joint angles (N, 6) of a dataset, in memory, plus its manifest."""
+    from .dataset import SyntheticDataset
+
+    ds = SyntheticDataset(root)
+    W, H = ds.image_size
+    images = np.empty((len(ds), H, W, 3), np.uint8)
+    for k, sh in enumerate(ds.iter_shards(["images"])):
+        s0 = int(ds.starts[k])
+        images[s0:s0 + len(sh["images"])] = sh["images"]
+    q = ds.labels()["q"]
+    info = dict(ds.manifest)
+    info["image_size"] = W
+    return images, q, info
+
+
+def setup_targets(info: dict, keypoints_path: Path | None):
+    """Kinematics, viewpoints and keypoints for the dataset's tool."""
+    from armpose_ros.paths import SOURCE_ROOT
+    from armpose_ros.viewpoints import default_viewpoints, stack_T_V
+
+    from .robot_mesh import kr6
+
+    tool = info.get("tool", "gripper")
+    desc, _tool, cloud = kr6(tool)
+    kp_path = keypoints_path or SOURCE_ROOT / "models" / f"keypoints_{tool}.json"
+    sel = json.loads(Path(kp_path).read_text())
+    idx = np.asarray(sel["source_index"])
+    T_V = stack_T_V(default_viewpoints(4))
+    net_cfg = NetConfig(input_size=int(info["image_size"]), n_points=len(idx))
+    return net_cfg, desc.model, T_V, cloud.P_initial[idx], cloud.labels[idx]
+
+
+if __name__ == "__main__":
+    main()
