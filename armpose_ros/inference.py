@@ -20,7 +20,7 @@ class ModelFiles:
     metadata: Path
 
     @staticmethod
-    def beside(onnx_path) -> "ModelFiles":
+    def beside(onnx_path) -> ModelFiles:
         p = Path(onnx_path)
         return ModelFiles(p, p.with_suffix(".json"))
 

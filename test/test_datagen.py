@@ -215,10 +215,9 @@ def test_smooth_trajectory(checker, rng):
 
 def test_supersampled_images_keep_the_configured_size():
     """render.supersample = 2 renders at 2x and stores images, masks and intrinsics at the configured size."""
+    from armpose_ros.paths import data_file
     from training.datagen import SampleGenerator, prepare
     from training.randomization import load_config
-
-    from armpose_ros.paths import data_file
 
     out = {}
     for ss in (1, 2):

@@ -16,8 +16,15 @@ def tiny_data(tmp_path_factory):
 
 def test_train_reduces_error_and_resumes(tiny_data, tmp_path):
     from training.network import NetConfig
-    from training.train import (TrainConfig, compute_targets, evaluate, load_training_arrays, setup_targets,
-                                to_input, train)
+    from training.train import (
+        TrainConfig,
+        compute_targets,
+        evaluate,
+        load_training_arrays,
+        setup_targets,
+        to_input,
+        train,
+    )
 
     images, q, info = load_training_arrays(tiny_data)
     assert images.shape == (96, 64, 64, 3) and q.shape == (96, 6)

@@ -1,0 +1,89 @@
+"""Write ``models/MODEL_CARD.md`` from the model metadata, its training log and its evaluation.
+
+    python -m training.model_card --model models/kr6r900sixx.onnx --run runs/kr6r900sixx --eval reports/evaluation.json
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+from armpose_ros.metadata import ModelMetadata
+
+
+def card(model: Path, run: Path | None, evaluation: Path) -> str:
+    md = ModelMetadata.load(model.with_suffix(".json"))
+    tr = md.extra.get("training", {})
+    ev = json.loads(evaluation.read_text())
+    rows = list(csv.DictReader((run / "log.csv").open())) if run and (run / "log.csv").is_file() else []
+    dg = tr.get("datagen_config", {})
+    net = tr.get("net", {})
+    jit = dg.get("camera_jitter", {})
+    lines = [
+        f"# Model card: `{model.name}`", "",
+        "Perspective generator for the KUKA KR 6 R900 sixx (paper section III.A): one 640x480 RGB image from the "
+        "calibrated camera in `config/camera.yaml` -> the arm's keypoint cloud at "
+        f"{len(md.viewpoints)} viewpoints ({' x '.join(map(str, md.output_shape))}, metres, viewpoint frames). "
+        "The runtime (`armpose_ros`) fits the joint angles from it; it is a backup check of the encoders, not a "
+        "replacement.", "",
+        "## Files", "",
+        f"- `{model.name}` ({model.stat().st_size / 1e6:.1f} MB), ONNX, input `{md.input_name}` "
+        f"(N x 3 x {md.input.height} x {md.input.width}, RGB, normalized), output `{md.output_name}`.",
+        f"- `{model.with_suffix('.json').name}`: kinematics, tool `{md.tool.name}`, viewpoints, camera, the input "
+        f"crop {list(md.input.crop)} of the camera image, normalization, {len(md.keypoints)} keypoints.", "",
+        "## Data", "",
+        f"- {tr.get('images', '?')} synthetic images rendered with MuJoCo (EGL, llvmpipe) from the real KR6 visual "
+        f"meshes of `rtb-data`, tool `{md.tool.name}`, at {md.input.width}x{md.input.height} through the workspace "
+        f"crop, supersampled {dg.get('render', {}).get('supersample', 1)}x; seed {tr.get('seed', '?')}; generation "
+        f"took {tr.get('data_seconds', 0) / 60:.1f} min on 2 cores.",
+        "- Domain randomization (`config/datagen.yaml`, as recorded in the metadata): calibration jitter "
+        f"({jit.get('translation', '?')} m, {jit.get('rotation_deg', '?')} deg, focal and principal point), "
+        "distractors and occluders between camera and arm, robot and scene colour intensity, procedural wall "
+        "and floor textures, 1-4 lights, image noise and blur; valid poses only (no self-collision, no floor "
+        "contact).",
+        "- Training augmentation on top: colour, contrast, saturation, gain, +-2 px shift, +-3 % scale, cutout, "
+        "noise.", "",
+        "## Training", "",
+        f"- Network: residual encoder, widths {net.get('widths')}, blocks {net.get('blocks')}, a whole-map "
+        "convolution head (fully convolutional); output de-normalized inside the graph.",
+        f"- `python -m training.pipeline` (seed {tr.get('seed', '?')}); AdamW, batch "
+        f"{tr.get('train_config', {}).get('batch', '?')}, peak lr {tr.get('train_config', {}).get('lr', '?')}, warm-up "
+        f"+ cosine over a wall-time budget of {tr.get('train_config', {}).get('time_budget_min', '?')} min; bf16 "
+        "autocast, channels_last, 2 threads, CPU only.",
+        f"- Training time: {tr.get('train_seconds', 0) / 60:.1f} min ({len(rows)} epochs)"
+        + (f"; final validation mean point error {float(rows[-1]['val_error_mm']):.1f} mm." if rows else "."),
+        f"- Code version: {tr.get('code_version', {})}", "",
+        "## Measured accuracy (`reports/evaluation.md`)", "",
+        f"Fresh 640x480 renders from evaluation seeds, through the runtime path; {ev['n_sweep']} sweep images and "
+        f"{ev['n_random']} random images.", "",
+        "| mode | set | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for m, r in ev["modes"].items():
+        lines.append(f"| {m} | sweep RMSE (deg) | " + " | ".join(f"{v:.2f}" for v in r["sweep_rmse_deg"]) + " |")
+        lines.append(f"| {m} | random RMSE (deg) | " + " | ".join(f"{v:.2f}" for v in r["random_rmse_deg"]) + " |")
+        gt90 = [r["table_II"][str(k)][">90"]["rmse"] for k in range(1, 7)]
+        lines.append(f"| {m} | visibility > 90 % RMSE (deg) | "
+                     + " | ".join("–" if v is None else f"{v:.2f}" for v in gt90) + " |")
+    ref = ev["modes"].get("refine", next(iter(ev["modes"].values())))
+    lines += ["", f"ADD (refine): mean {ref['ADD_mean_mm']:.1f} mm, AUC 0-100 mm {ref['ADD_AUC_0_100mm']:.3f}.", "",
+              "## Limits", "",
+              "- Trained for this camera placement only; a new placement needs new data and training.",
+              "- Synthetic data only: not yet validated on real images.",
+              "- Joint 6 is seen only through the tool; angles 360 deg apart look the same (the node tracks the "
+              "previous estimate to pick the representative).", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--model", type=Path, default=Path("models/kr6r900sixx.onnx"))
+    p.add_argument("--run", type=Path, default=None)
+    p.add_argument("--eval", type=Path, default=Path("reports/evaluation.json"))
+    p.add_argument("--out", type=Path, default=Path("models/MODEL_CARD.md"))
+    a = p.parse_args(argv)
+    a.out.write_text(card(a.model, a.run, a.eval))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
