@@ -209,8 +209,13 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
                 table[link][name] = {"rmse": float(np.sqrt(np.mean(e ** 2))) if sel.any() else None,
                                      "count": int(sel.sum()), "paper": PAPER_TABLE_II[link].get(int(name))
                                      if name.isdigit() else None}
+        conf = rand["confidence"][m] >= 0.5  # the node's default min_confidence: what the monitor compares
+        confident = [float(np.sqrt(np.mean(e_rd[conf[:, j], j] ** 2))) if conf[:, j].any() else None
+                     for j in range(6)]
         report["modes"][m] = {
             "sweep_rmse_deg": sweep_rmse,
+            "random_rmse_confident_deg": confident,
+            "random_confident_fraction": conf.mean(0).tolist(),
             "random_rmse_deg": np.sqrt((e_rd ** 2).mean(0)).tolist(),
             "random_mae_deg": e_rd.mean(0).tolist(),
             "table_II": table,
@@ -227,7 +232,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     np.savez_compressed(out_dir / "evaluation_raw.npz", sweep_q_true=sweep["q_true"], sweep_joint=j_sweep,
                         **{f"sweep_q_{m}": sweep["q"][m] for m in MODES},
                         rand_q_true=rand["q_true"], rand_visibility=rand["visibility"],
-                        **{f"rand_q_{m}": rand["q"][m] for m in MODES})
+                        **{f"rand_q_{m}": rand["q"][m] for m in MODES},
+                        **{f"rand_confidence_{m}": rand["confidence"][m] for m in MODES})
     return report
 
 
@@ -274,6 +280,8 @@ def markdown(r: dict) -> str:
         lines.append(f"| sweep | {m} | " + " | ".join(_f(v, 2) for v in mm["sweep_rmse_deg"]) + " |")
         lines.append(f"| random | {m} | " + " | ".join(_f(v, 2) for v in mm["random_rmse_deg"]) + " |")
         lines.append(f"| random MAE | {m} | " + " | ".join(_f(v, 2) for v in mm["random_mae_deg"]) + " |")
+        lines.append(f"| random, confidence >= 0.5 | {m} | "
+                     + " | ".join(_f(v, 2) for v in mm["random_rmse_confident_deg"]) + " |")
     lines += ["", "![Fig. 9](fig9_sweep.png)", ""]
     lines += ["## Table II: RMSE (deg) by visibility of the joint's link", "",
               "Bins: 30 = [20, 40) %, 50 = [40, 60) %, 70 = [60, 80) %, >90 = [90, 100] %. Cells: ours (count) "
