@@ -1,0 +1,227 @@
+"""Long-run fault detection score: many injected encoder faults and long healthy stretches, replayed
+through the estimator node with the shipped model, scored against the ground truth.
+
+    python benchmarks/fault_detection.py                 # the shipped model -> benchmarks/results/
+    python benchmarks/fault_detection.py --quick --estimator oracle --out /tmp/fd   # a 20 s smoke run
+
+A plan of scenarios is made from ``--seed``: bags of ``--bag-length`` seconds (smooth random
+motion, every fourth a pick-and-place cycle), each a sequence of healthy stretches (some with an
+occluded wrist) and faults, until every kind (offset, drift, stuck, noise, dropout) has
+``--faults-per-kind`` faults and the healthy stretches add up to ``--healthy-min`` minutes.
+Offsets cover the acceptance sizes: 5-15 deg on joints 1-3, 10-20 deg on joints 4-5, 25-40 deg on
+joint 6.  Each bag is rendered (640x480 rgb8, 30 Hz, mcap with zstd chunks), replayed once at
+rate 1.0 (the node processes the newest image only, so a faster replay would drop frames) into
+the in-process node while its outputs are recorded, then cut down to its ground truth and
+encoder topics (``--keep-bags`` keeps the images) so the work folder stays small.
+
+Results: ``<out>/fault_detection.json`` and ``.md`` (the acceptance criteria: no ERROR on healthy
+stretches, at most 1 false WARN a minute, every offset >= 5 deg on joints 1-3 and >= 10 deg on
+joints 4-5 detected within 1 s) plus one bag's timeline and error plots.  ``benchmarks/results`` is
+for the shipped model only: another estimator needs an explicit ``--out``.  Expect about 20 minutes
+of bags with the defaults: render time (about 1x real time on 2 cores) plus replay time (1x).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import shutil
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+RESULTS = ROOT / "benchmarks" / "results"
+KINDS = ("offset", "drift", "stuck", "noise", "dropout")
+DURATION = {"offset": 3.0, "drift": 5.0, "stuck": 4.0, "noise": 3.0, "dropout": 2.5}
+
+
+def fault_list(rng: np.random.Generator, per_kind: int) -> list[dict]:
+    """``per_kind`` faults of every kind, shuffled (joint, size, duration)."""
+    faults = []
+    offsets = [(j, s) for j in (1, 2, 3) for s in (5.0, 7.0, 10.0, 15.0)] + \
+              [(j, s) for j in (4, 5) for s in (10.0, 15.0, 20.0)] + [(6, 25.0), (6, 40.0)]
+    for k in range(per_kind):
+        j, s = offsets[k % len(offsets)]
+        faults.append({"kind": "offset", "joint": j, "size": float(s * rng.choice([-1, 1]))})
+        faults.append({"kind": "drift", "joint": int(rng.integers(1, 6)),
+                       "size": float(rng.uniform(2.0, 5.0) * rng.choice([-1, 1]))})
+        faults.append({"kind": "stuck", "joint": int(rng.integers(1, 6))})
+        faults.append({"kind": "noise", "joint": int(rng.integers(1, 7)), "size": float(rng.uniform(8.0, 20.0))})
+        faults.append({"kind": "dropout"} if k % 2 == 0 else {"kind": "dropout", "joint": int(rng.integers(1, 7))})
+    order = rng.permutation(len(faults))
+    return [faults[i] for i in order]
+
+
+def plan(seed: int, per_kind: int, healthy_min: float, bag_length: float, recovery_s: float = 3.0,
+         warmup_s: float = 3.0) -> list[dict]:
+    """Scenario dicts (training.scenario) for the whole run."""
+    rng = np.random.default_rng(seed)
+    faults = fault_list(rng, per_kind)
+    gap = max(5.0, healthy_min * 60.0 / len(faults) * 1.1)  # healthy seconds before each fault (10 % margin)
+    bags, cur, t, k = [], None, 0.0, 0
+    while k < len(faults) or cur is not None:
+        if cur is None:
+            n = len(bags)
+            traj = {"kind": "pick_and_place"} if n % 4 == 3 else {"kind": "smooth", "speed_fraction": 0.25}
+            cur = {"name": f"fd_{seed}_{n:02d}", "seed": seed * 1000 + n, "compression": "zstd",
+                   "trajectory": traj, "faults": [], "occlusions": []}
+            t = warmup_s
+        if k >= len(faults):
+            cur["duration"] = round(t + gap, 2)  # a healthy tail
+            bags.append(cur)
+            cur = None
+            continue
+        f = dict(faults[k])
+        d = DURATION[f["kind"]]
+        g = float(rng.uniform(0.8, 1.2) * gap)
+        if t + g + d + recovery_s > bag_length and cur["faults"]:
+            cur["duration"] = round(t + 1.0, 2)
+            bags.append(cur)
+            cur = None
+            continue
+        if len(cur["faults"]) % 3 == 1 and g > 4.0:  # an occluded wrist in the middle of some healthy stretches
+            a = t + g / 2 - 1.0
+            cur["occlusions"].append({"start": round(a, 2), "end": round(a + 2.0, 2), "target": "wrist"})
+        f["start"] = round(t + g, 2)
+        f["end"] = round(t + g + d, 2)
+        cur["faults"].append(f)
+        t = f["end"] + recovery_s
+        k += 1
+    return bags
+
+
+def run(args) -> int:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from armpose_ros.replay import copy_bag
+    from armpose_ros.score import score
+    from training.bagrun import run_session, shipped_model
+    from training.scenario import build_bag, load_scenario
+
+    shipped = args.estimator == "model" and args.model is None
+    out = Path(args.out) if args.out else RESULTS
+    if not shipped and out.resolve() == RESULTS.resolve():
+        sys.exit("benchmarks/results is for the shipped model only: pass --out for another estimator or model")
+    model = Path(args.model) if args.model else shipped_model()
+    if args.estimator == "model" and not model.is_file():
+        sys.exit(f"model {model} not found")
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    if args.quick:
+        scen = [{"name": "fd_quick", "seed": args.seed, "duration": 20.0, "compression": "zstd",
+                 "trajectory": {"kind": "smooth", "speed_fraction": 0.25},
+                 "occlusions": [{"start": 2.0, "end": 4.0, "target": "wrist"}],
+                 "faults": [{"kind": "offset", "joint": 2, "start": 5.0, "end": 7.0, "size": 10.0},
+                            {"kind": "stuck", "joint": 1, "start": 8.5, "end": 11.0},
+                            {"kind": "drift", "joint": 3, "start": 12.0, "end": 15.0, "size": 4.0},
+                            {"kind": "noise", "joint": 5, "start": 15.5, "end": 17.0, "size": 15.0},
+                            {"kind": "dropout", "start": 17.5, "end": 19.5}]}]
+    else:
+        scen = plan(args.seed, args.faults_per_kind, args.healthy_min, args.bag_length)
+    if args.blank_images:
+        if args.estimator != "oracle":
+            sys.exit("--blank-images only makes sense with --estimator oracle (a harness check)")
+        scen = [dict(d, images="blank") for d in scen]
+    (work / "plan.json").write_text(json.dumps(scen, indent=1))
+    n_faults = sum(len(s["faults"]) for s in scen)
+    total = sum(s["duration"] for s in scen)
+    print(f"fault_detection: {len(scen)} bags, {total / 60:.1f} min, {n_faults} faults; work folder {work}",
+          flush=True)
+    domain = random.SystemRandom().randint(1, 100)
+    pairs = []
+    t0 = time.time()
+    for i, d in enumerate(scen):
+        sc = load_scenario(d)
+        bag = work / "bags" / sc.name
+        truth = work / "truth" / sc.name
+        rec = work / "recordings" / sc.name
+        done = (rec / "session.json").is_file() and (truth / "metadata.yaml").is_file() and \
+            json.loads((truth / "faults.json").read_text()).get("scenario_hash") == sc.hash()
+        if done and not args.restart:
+            print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
+            pairs.append((truth, rec))
+            continue
+        for p in (bag, truth, rec):
+            if p.exists():
+                shutil.rmtree(p)
+        t = time.time()
+        build_bag(sc, bag, workers=args.workers, progress=False)
+        t_render = time.time() - t
+        t = time.time()
+        res = run_session(bag, rec, estimator=args.estimator, model_path=model if args.estimator == "model" else None,
+                          domain_id=domain, rate=1.0, settle_s=1.5, in_process=not args.node_process,
+                          params={"diagnostics_period_s": 0.5, "onnx_threads": args.onnx_threads})
+        copy_bag(bag, truth)
+        if not args.keep_bags:
+            shutil.rmtree(bag)
+        nc = res.node_counts
+        print(f"[{i + 1}/{len(scen)}] {sc.name}: {sc.duration:.0f} s, {len(sc.faults)} faults; rendered in "
+              f"{t_render:.0f} s, replayed in {time.time() - t:.0f} s; processed {nc.get('processed')} dropped "
+              f"{nc.get('dropped')} (elapsed {(time.time() - t0) / 60:.1f} min)", flush=True)
+        pairs.append((truth, rec))
+    report_dir = work / "report"
+    s, md, js = score(pairs, report_dir, name="fault_detection", title="Fault detection (long run)")
+    s["run"] = {"date": datetime.now(UTC).isoformat(timespec="seconds"), "seed": args.seed, "quick": args.quick,
+                "faults_per_kind": args.faults_per_kind, "healthy_min_target": args.healthy_min,
+                "bag_length_s": args.bag_length, "estimator": args.estimator,
+                "model": str(model) if args.estimator == "model" else None, "replay_rate": 1.0,
+                "node": "child process" if args.node_process else "in-process", "machine": platform.platform(),
+                "cpus": os.cpu_count(), "wall_min": round((time.time() - t0) / 60, 2)}
+    out.mkdir(parents=True, exist_ok=True)
+    # the committed result: the JSON and markdown, plus the first bag's plots next to them
+    plots = [Path(p) for b in s["bags"][:1] for p in b["plots"]]
+    kept = []
+    for p in plots:
+        dst = out / f"fault_detection_{p.name}"
+        shutil.copy2(p, dst)
+        kept.append(str(dst))
+    for b in s["bags"]:
+        b["plots"] = [str(out / f"fault_detection_{Path(p).name}") for p in b["plots"] if Path(p) in plots]
+    from armpose_ros.score import write_report
+    md, js = write_report(s, out, "fault_detection")
+    print(f"\n{md}\n{js}\nfull report with every bag's plots: {report_dir / 'fault_detection.md'}")
+    c = s["criteria"]
+    for k, v in c.items():
+        print(f"  {'PASS' if v['pass'] else 'FAIL'}  {k}")
+    return 0 if s["pass"] else 1
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--faults-per-kind", type=int, default=20)
+    ap.add_argument("--healthy-min", type=float, default=10.0, help="minutes of healthy stretches (at least)")
+    ap.add_argument("--bag-length", type=float, default=120.0, help="seconds per bag (about)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--estimator", choices=("model", "oracle"), default="model")
+    ap.add_argument("--model", default=None, help="ONNX model (default: the shipped one)")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="render processes")
+    ap.add_argument("--onnx-threads", type=int, default=2)
+    ap.add_argument("--node-process", action="store_true", help="run the node as a child process")
+    ap.add_argument("--work", default=str(ROOT / "data" / "fault_detection"), help="bags, recordings, full report")
+    ap.add_argument("--out", default=None, help="results folder (default: benchmarks/results, shipped model only)")
+    ap.add_argument("--keep-bags", action="store_true", help="keep the rendered image bags")
+    ap.add_argument("--restart", action="store_true", help="replay bags that were replayed already")
+    ap.add_argument("--quick", action="store_true", help="one 20 s bag with one fault of each kind (smoke test)")
+    ap.add_argument("--blank-images", action="store_true", help="grey frames instead of rendering (with --estimator "
+                                                                 "oracle: a fast check of the harness)")
+    ap.add_argument("--plan-only", action="store_true", help="print the plan and exit")
+    a = ap.parse_args(argv)
+    if a.plan_only:
+        scen = plan(a.seed, a.faults_per_kind, a.healthy_min, a.bag_length)
+        kinds = {k: sum(f["kind"] == k for s in scen for f in s["faults"]) for k in KINDS}
+        print(json.dumps({"bags": len(scen), "minutes": round(sum(s["duration"] for s in scen) / 60, 2),
+                          "faults": kinds}, indent=1))
+        return 0
+    return run(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
