@@ -128,6 +128,18 @@ def add_metrics(model, P_initial, labels, q, q_true) -> dict:
             "ADD_AUC_0_100mm": float(np.trapezoid(acc, th) / 100.0)}
 
 
+def suggest_thresholds(report: dict, mode: str = "refine", warn_factor: float = 3.0,
+                       floor_deg=(2.0, 2.0, 2.0, 3.0, 3.0, 5.0)) -> dict:
+    """Per-joint WARN / ERROR thresholds (deg) for the fault monitor from the measured error of the
+    estimates it compares (confidence >= 0.5): WARN = 3 x RMSE (at least a floor), ERROR = 2 x WARN."""
+    rmse = report["modes"][mode]["random_rmse_confident_deg"]
+    warn = [float(min(90.0, np.ceil(max(f, warn_factor * (r if r is not None else 90.0)))))
+            for r, f in zip(rmse, floor_deg, strict=True)]
+    return {"mode": mode, "rule": f"warn = max(floor, {warn_factor} x RMSE of confident estimates), error = 2 x warn "
+                                  "(at most 90 / 180)",
+            "rmse_confident_deg": rmse, "warn_threshold_deg": warn, "error_threshold_deg": [2 * w for w in warn]}
+
+
 def timing_ms(t: list) -> dict:
     a = np.asarray(t) * 1000
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
@@ -222,6 +234,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             **add_metrics(md.robot, kp.P_initial, kp.labels, rand["q"][m], rand["q_true"]),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
         }
+    report["suggested_thresholds"] = suggest_thresholds(report)
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
     report["onnx_vs_torch"] = onnx_vs_torch_ms(runtime, torch_checkpoint)
     report["seconds"] = time.time() - t_start
@@ -300,6 +313,13 @@ def markdown(r: dict) -> str:
     for m in MODES:
         mm = r["modes"][m]
         lines.append(f"| {m} | {mm['ADD_mean_mm']:.1f} | {mm['ADD_median_mm']:.1f} | {mm['ADD_AUC_0_100mm']:.3f} |")
+    th = r.get("suggested_thresholds")
+    if th:
+        lines += ["", "## Fault-monitor thresholds derived from this evaluation", "", th["rule"] + ":", "",
+                  "| | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---:|---:|---:|---:|---:|---:|",
+                  "| RMSE, confident (deg) | " + " | ".join(_f(v, 2) for v in th["rmse_confident_deg"]) + " |",
+                  "| WARN (deg) | " + " | ".join(_f(v, 0) for v in th["warn_threshold_deg"]) + " |",
+                  "| ERROR (deg) | " + " | ".join(_f(v, 0) for v in th["error_threshold_deg"]) + " |"]
     lines += ["", "## Time per frame (ms)", "", "| stage | p50 | p99 |", "|---|---:|---:|"]
     for k, v in r["timing_ms"].items():
         lines.append(f"| {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
