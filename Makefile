@@ -9,7 +9,7 @@ export MUJOCO_GL ?= egl
 export LP_NUM_THREADS ?= 0
 export ROS_PYTHON_CHECK_FIELDS ?= 1
 
-.PHONY: setup test demo lint clean apt
+.PHONY: setup test lint clean apt
 
 setup: apt $(STAMP)
 
@@ -33,10 +33,6 @@ $(STAMP): $(PY) requirements.txt requirements-train.txt requirements-dev.txt set
 
 test: setup
 	$(PY) -m pytest -q
-
-# the bundled demo scenario through the estimator with the shipped model (renders data/bags/demo once)
-demo: setup
-	$(PY) -m training.demo
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -52,6 +52,8 @@ def main(argv=None):
     manifest = generate(data, a.count, seed=a.seed, workers=a.workers, resume=True,
                         overrides={"render": {"tool": a.tool, "supersample": 2}})
     t_data = time.time() - t0
+    if t_data < 60 and manifest.get("generation"):  # an existing dataset was reused: report how long it took
+        t_data = float(manifest["generation"]["seconds"])
 
     images, q, info = load_training_arrays(data)
     kp_path = SOURCE_ROOT / "models" / f"keypoints_{a.tool}.json"

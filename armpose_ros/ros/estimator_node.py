@@ -559,9 +559,11 @@ def _num(v, digits: int) -> str:
 def main(args=None) -> None:
     rclpy.init(args=args)
     node = None
+    # the executor first: a SIGINT while it is being constructed leaves a half-built object whose
+    # __del__ prints a traceback; once the node has logged that it runs, the executor exists
+    executor = SingleThreadedExecutor()
     try:
         node = EstimatorNode()
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

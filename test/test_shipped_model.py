@@ -1,0 +1,63 @@
+"""The shipped model: loads, agrees with its metadata, works through the runtime path, and bad files fail clearly."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from armpose_ros.estimator import Estimator, ModelError
+from armpose_ros.inference import PerspectiveGeneratorRuntime
+from armpose_ros.metadata import ModelMetadata
+from armpose_ros.paths import data_file
+
+MODEL = data_file("models", "kr6r900sixx.onnx")
+# these check the shipped model; they switch on when models/kr6r900sixx.onnx is committed (issue 5)
+pytestmark = pytest.mark.skipif(not MODEL.is_file(), reason=f"no shipped model yet ({MODEL})")
+
+
+def test_shipped_model_files():
+    assert MODEL.is_file(), f"the shipped model is missing: {MODEL}"
+    assert MODEL.stat().st_size < 20e6
+    md = ModelMetadata.load(MODEL.with_suffix(".json"))
+    assert md.robot.joint_names == [f"joint_a{i}" for i in range(1, 7)]
+    assert md.tool.name == "gripper" and len(md.viewpoints) == 4
+    assert 0.005 <= len(md.keypoints) / 20293 <= 0.02
+    assert data_file("models", "MODEL_CARD.md").is_file()
+    rt = PerspectiveGeneratorRuntime(MODEL, threads=1)
+    assert rt.run(np.zeros((2, 3, md.input.height, md.input.width), np.float32)).shape == (2,) + md.output_shape
+
+
+def test_quick_evaluation_through_the_runtime_path(tmp_path):
+    """A few fresh renders (never seen in training) through crop, ONNX and fitting: joints 1-3 roughly right."""
+    from training.evaluate import evaluate
+
+    r = evaluate(MODEL, tmp_path, n_random=12, sweep_step=40.0, quick=False, seed=7_777_777, progress=False)
+    assert (tmp_path / "evaluation.md").is_file() and (tmp_path / "fig9_sweep.png").is_file()
+    rmse = r["modes"]["refine"]["sweep_rmse_deg"]
+    assert max(rmse[:3]) < 15.0, rmse  # a broken model, crop or normalization gives tens of degrees
+
+
+def test_mismatched_model_files_fail_clearly(tmp_path):
+    onnx = tmp_path / "m.onnx"
+    shutil.copy(MODEL, onnx)
+    d = json.loads(MODEL.with_suffix(".json").read_text())
+    # metadata for another robot
+    other = json.loads(json.dumps(d))
+    other["robot"]["joints"][0]["name"] = "shoulder_pan_joint"
+    onnx.with_suffix(".json").write_text(json.dumps(other))
+    with pytest.raises(ModelError, match="another robot"):
+        Estimator.load(onnx, joint_names=[f"joint_a{i}" for i in range(1, 7)])
+    # metadata declaring fewer keypoints than the network outputs
+    fewer = json.loads(json.dumps(d))
+    fewer["keypoints"]["P_initial"] = fewer["keypoints"]["P_initial"][:-5]
+    fewer["keypoints"]["link"] = fewer["keypoints"]["link"][:-5]
+    fewer["keypoints"].pop("source_index", None)
+    fewer["onnx"]["output_shape"][1] -= 5
+    onnx.with_suffix(".json").write_text(json.dumps(fewer))
+    with pytest.raises((ModelError, ValueError), match="output shape"):
+        Estimator.load(onnx)
+    # a corrupt ONNX file
+    onnx.with_suffix(".json").write_text(json.dumps(d))
+    onnx.write_bytes(MODEL.read_bytes()[:1000])
+    with pytest.raises((ModelError, ValueError), match="cannot load ONNX model"):
+        Estimator.load(onnx)
