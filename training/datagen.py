@@ -480,7 +480,7 @@ def _progress(total: int, enabled: bool, initial: int = 0):
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
-def _parse_override(s: str) -> dict:
+def parse_override(s: str) -> dict:
     """``section.key=value`` (value parsed as YAML) -> nested dict."""
     import yaml
 
@@ -505,7 +505,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="processes (one renderer each)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", default=None, help="datagen YAML (default: config/datagen.yaml)")
-    ap.add_argument("--set", action="append", default=[], type=_parse_override, metavar="SECTION.KEY=VALUE",
+    ap.add_argument("--set", action="append", default=[], type=parse_override, metavar="SECTION.KEY=VALUE",
                     help="override a config value, e.g. --set render.width=160 --set distractors.enabled=false")
     ap.add_argument("--resume", action="store_true", help="keep complete shards of an interrupted identical run")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")

@@ -844,27 +844,16 @@ def read_ground_truth(bag) -> dict:
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
-def _parse_set(s: str) -> dict:
-    if "=" not in s:
-        raise argparse.ArgumentTypeError(f"--set expects key.sub=value, got {s!r}")
-    k, v = s.split("=", 1)
-    d: dict = {}
-    cur = d
-    parts = k.strip().split(".")
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-    cur[parts[-1]] = yaml.safe_load(v)
-    return d
-
-
 def main(argv=None) -> int:
+    from .datagen import parse_override
+
     ap = argparse.ArgumentParser(prog="python -m training.scenario", description=__doc__.split("\n\n")[0])
     ap.add_argument("scenario", help="scenario YAML (or the name of one in config/scenarios)")
     ap.add_argument("--out", required=True, help="bag folder to write")
     ap.add_argument("--storage", choices=("mcap", "sqlite3"), default=None, help="default: the scenario's (mcap)")
     ap.add_argument("--compression", choices=("none", "zstd"), default=None, help="mcap chunk compression")
     ap.add_argument("--workers", type=int, default=1, help="render processes")
-    ap.add_argument("--set", action="append", default=[], type=_parse_set, metavar="KEY=VALUE",
+    ap.add_argument("--set", action="append", default=[], type=parse_override, metavar="KEY=VALUE",
                     help="override a scenario value, e.g. --set duration=5 --set rates.image=10")
     ap.add_argument("--overwrite", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
