@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -32,19 +31,12 @@ os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import cpu_name  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 RESULTS = ROOT / "benchmarks" / "results"
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def _chunks(fn, n_frames: int, chunk: int = 100, start: int = 0) -> list[float]:
@@ -219,7 +211,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     import mujoco
 
-    results = {"machine": {"cpu": _cpu(), "cores": os.cpu_count(), "mujoco": mujoco.__version__,
+    results = {"machine": {"cpu": cpu_name(), "cores": os.cpu_count(), "mujoco": mujoco.__version__,
                            "load_before": [round(x, 2) for x in os.getloadavg()]},
                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     results["single_process"] = single_process(a.frames)

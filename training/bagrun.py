@@ -378,10 +378,9 @@ def run_session(bag, recording, **kw) -> SessionResult:
 # --------------------------------------------------------------------------------------
 def node_main(argv) -> int:
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.utilities import remove_ros_args
 
-    from armpose_ros.ros.estimator_node import EstimatorNode
+    from armpose_ros.ros.estimator_node import EstimatorNode, spin
 
     ap = argparse.ArgumentParser(prog="python -m training.bagrun node")
     ap.add_argument("--estimator", choices=("model", "oracle"), default="model")
@@ -397,18 +396,7 @@ def node_main(argv) -> int:
                 return
             time.sleep(1.0)
     threading.Thread(target=orphaned, daemon=True).start()
-    node = None
-    try:
-        node = EstimatorNode(make_estimator(a.estimator, a.bag))
-        ex = SingleThreadedExecutor()
-        ex.add_node(node)
-        ex.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin(lambda: EstimatorNode(make_estimator(a.estimator, a.bag)))
     return 0
 
 

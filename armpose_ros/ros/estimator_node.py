@@ -556,14 +556,17 @@ def _num(v, digits: int) -> str:
     return "nan" if v is None or not np.isfinite(v) else f"{float(v):.{digits}f}"
 
 
-def main(args=None) -> None:
-    rclpy.init(args=args)
+def spin(make_node, args=None) -> None:
+    """Init rclpy (unless the caller did), build the node with ``make_node()``, spin until Ctrl-C or
+    shutdown, clean up."""
+    if not rclpy.ok():
+        rclpy.init(args=args)
     node = None
     # the executor first: a SIGINT while it is being constructed leaves a half-built object whose
     # __del__ prints a traceback; once the node has logged that it runs, the executor exists
     executor = SingleThreadedExecutor()
     try:
-        node = EstimatorNode()
+        node = make_node()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -572,6 +575,10 @@ def main(args=None) -> None:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def main(args=None) -> None:
+    spin(EstimatorNode, args)
 
 
 if __name__ == "__main__":
