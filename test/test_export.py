@@ -1,4 +1,6 @@
 """Export path: torch and onnxruntime agree, and the metadata matches the network's output."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -7,27 +9,32 @@ from armpose_ros.camera import CameraModel
 from armpose_ros.inference import PerspectiveGeneratorRuntime
 from armpose_ros.metadata import InputSpec, ModelMetadata
 from armpose_ros.paths import data_file
-from armpose_ros.preprocess import workspace_crop
-from armpose_ros.viewpoints import default_viewpoints
+from armpose_ros.preprocess import crop_camera, workspace_crop
+from armpose_ros.viewpoints import default_viewpoints, stack_T_V
 from training.export import build_metadata, export_onnx
-from training.network import NetConfig, PerspectiveGenerator
+from training.network import LiftGeometry, NetConfig, PerspectiveGenerator, build_network
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+@pytest.fixture(scope="module", params=["heatmap", "regression"])
+def exported(tmp_path_factory, request):
     from training.robot_mesh import kr6
     desc, tool, cloud = kr6("gripper")
     idx = np.arange(0, len(cloud.P_initial), 211)
     cfg = NetConfig(input_size=64, n_points=len(idx), widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8)
     torch.manual_seed(0)
     mean, std = torch.randn(4, len(idx), 3), torch.rand(4, len(idx), 3) + 0.1
-    net = PerspectiveGenerator(cfg, mean, std)
+    cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
+    if request.param == "heatmap":  # the shipped form: camera lifting and viewpoint transforms inside the graph
+        cam_in = crop_camera(cam, workspace_crop(cam), (64, 64))
+        geo = LiftGeometry(cam_in.K, cam_in.T_base_camera, stack_T_V(default_viewpoints(4)), np.full(len(idx), 2.4))
+        net = build_network(replace(cfg, decoder_channels=8), geo)
+    else:
+        net = PerspectiveGenerator(cfg, mean, std)
     with torch.no_grad():  # non-trivial batch-norm statistics
         for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
                 m.running_mean.uniform_(-0.5, 0.5)
                 m.running_var.uniform_(0.5, 2.0)
-    cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
     md = build_metadata("tiny", desc, tool, default_viewpoints(4), cam, InputSpec(64, 64, workspace_crop(cam)),
                         cloud.P_initial[idx], cloud.labels[idx], idx)
     path = export_onnx(net, md, tmp_path_factory.mktemp("model"))
@@ -48,7 +55,7 @@ def test_torch_and_onnxruntime_agree(exported):
 def test_metadata_matches_network(exported):
     net, path = exported
     md = ModelMetadata.load(path.with_suffix(".json"))
-    assert md.output_shape == tuple(net.out_mean.shape)
+    assert md.output_shape == tuple(net.output_shape)
     assert md.onnx_file == path.name
 
 

@@ -14,12 +14,14 @@ def tiny_data(tmp_path_factory):
     return out
 
 
-def test_train_reduces_error_and_resumes(tiny_data, tmp_path):
+@pytest.mark.parametrize("head", ["heatmap", "regression"])
+def test_train_reduces_error_and_resumes(tiny_data, tmp_path, head):
     from training.network import NetConfig
     from training.train import (
         TrainConfig,
         compute_targets,
         evaluate,
+        lift_geometry,
         load_training_arrays,
         setup_targets,
         to_input,
@@ -31,9 +33,12 @@ def test_train_reduces_error_and_resumes(tiny_data, tmp_path):
     _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
     targets = compute_targets(model, T_V, P_initial[:40], labels[:40], q)
     assert targets.shape == (96, 4, 40, 3)
-    net_cfg = NetConfig(input_size=64, n_points=40, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8)
+    net_cfg = NetConfig(input_size=64, n_points=40, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8,
+                        head=head, decoder_channels=16)
+    geometry = lift_geometry(info, T_V, targets)
+    assert geometry.z_mean.shape == (40,) and np.all((geometry.z_mean > 1.0) & (geometry.z_mean < 4.0))
     cfg = TrainConfig(epochs=3, batch=16, lr=3e-3, val_fraction=0.2)
-    net = train(images, targets, net_cfg, cfg, tmp_path, log=lambda *a: None)
+    net = train(images, targets, net_cfg, cfg, tmp_path, log=lambda *a: None, geometry=geometry)
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert len(rows) == 3
     # a network that predicts the mean cloud has an error of this size; training must do better than the start
@@ -45,7 +50,7 @@ def test_train_reduces_error_and_resumes(tiny_data, tmp_path):
     assert (tmp_path / "best.pt").is_file() and (tmp_path / "curves.png").stat().st_size > 1000
     # resume continues from the checkpoint (one more epoch)
     cfg2 = TrainConfig(epochs=4, batch=16, lr=3e-3, val_fraction=0.2)
-    train(images, targets, net_cfg, cfg2, tmp_path, resume=True, log=lambda *a: None)
+    train(images, targets, net_cfg, cfg2, tmp_path, resume=True, log=lambda *a: None, geometry=geometry)
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
     assert to_input(torch.from_numpy(images[:2])).shape == (2, 3, 64, 64)
@@ -57,3 +62,42 @@ def test_schedule_warms_up_and_decays():
     s = Schedule(1.0)
     assert s.lr(0.0) == pytest.approx(0.1) and s.lr(0.05) == pytest.approx(1.0)
     assert s.lr(0.5) < 1.0 and s.lr(1.0) == pytest.approx(0.01)
+
+
+def test_heatmap_head_lifts_a_peak_to_its_3d_point():
+    """A sharp heatmap peak at a cell centre with a depth lifts to the point the camera sees there, in each view."""
+    import torch
+
+    from armpose_ros.camera import CameraModel
+    from armpose_ros.paths import data_file
+    from armpose_ros.preprocess import crop_camera, workspace_crop
+    from armpose_ros.viewpoints import default_viewpoints, stack_T_V, to_viewpoints
+    from training.network import HeatmapPerspectiveGenerator, LiftGeometry, NetConfig
+
+    cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
+    cam_in = crop_camera(cam, workspace_crop(cam), (64, 64))
+    T_V = stack_T_V(default_viewpoints(4))
+    m = 5
+    z_mean = np.full(m, 2.4)
+    cfg = NetConfig(input_size=64, n_points=m, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), decoder_channels=8)
+    net = HeatmapPerspectiveGenerator(cfg, LiftGeometry(cam_in.K, cam_in.T_base_camera, T_V, z_mean)).eval()
+    H = 64 // cfg.heatmap_stride
+    rng = np.random.default_rng(1)
+    rows, cols = rng.integers(0, H, m), rng.integers(0, H, m)
+    depth = rng.uniform(-0.4, 0.4, m)  # depth-map value: z = z_mean + 0.5 * depth
+    out = torch.zeros(1, 4 * m * 2, H, H)
+    for k in range(4):
+        for j in range(m):
+            c = (k * m + j) * 2
+            out[0, c, rows[j], cols[j]] = 50.0  # logit peak
+            out[0, c + 1] = float(depth[j])
+    P_views = net.lift(out.contiguous(memory_format=torch.channels_last)).detach().numpy()[0]
+    s = cfg.heatmap_stride
+    u, v = cols * s + (s - 1) / 2, rows * s + (s - 1) / 2
+    z = z_mean + 0.5 * depth
+    K = cam_in.K
+    X_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    P_base = X_cam @ cam_in.T_base_camera[:3, :3].T + cam_in.T_base_camera[:3, 3]
+    assert np.abs(P_views - to_viewpoints(P_base, T_V)).max() < 1e-4
+    # and the camera projects the lifted base-frame points back onto the peaks' pixels
+    assert np.abs(cam_in.project(P_base).uv - np.stack([u, v], 1)).max() < 1e-6

@@ -161,11 +161,11 @@ def onnx_vs_torch_ms(runtime, ckpt: Path | None, n: int = 50) -> dict:
     if ckpt is not None and Path(ckpt).is_file():
         import torch
 
-        from .network import NetConfig, PerspectiveGenerator
+        from .network import NetConfig, build_network
 
         state = torch.load(ckpt, weights_only=False)
-        net = PerspectiveGenerator(NetConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                for k, v in state["cfg"].items()}))
+        cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in state["cfg"].items()}
+        net = build_network(NetConfig(**{"head": "regression", **cfg}))  # v0 checkpoints predate `head`
         net.load_state_dict(state["net"])
         net.eval()
         torch.set_num_threads(2)

@@ -11,8 +11,6 @@ from armpose_ros.metadata import InputSpec, Keypoints, ModelMetadata
 from armpose_ros.tool import Tool
 from armpose_ros.viewpoints import Viewpoint
 
-from .network import PerspectiveGenerator
-
 
 def build_metadata(name: str, desc, tool: Tool, viewpoints: list[Viewpoint], camera: CameraModel,
                    input_spec: InputSpec, P_initial: np.ndarray, labels: np.ndarray,
@@ -21,13 +19,13 @@ def build_metadata(name: str, desc, tool: Tool, viewpoints: list[Viewpoint], cam
                          Keypoints(P_initial, labels, source_index), onnx_file=f"{name}.onnx", extra=extra or {})
 
 
-def export_onnx(net: PerspectiveGenerator, metadata: ModelMetadata, out_dir, opset: int = 17) -> Path:
+def export_onnx(net, metadata: ModelMetadata, out_dir, opset: int = 17) -> Path:
     """Write ``<name>.onnx`` and ``<name>.json``; returns the ONNX path.  Batch size is dynamic."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = metadata.input
-    if tuple(net.out_mean.shape) != metadata.output_shape:
-        raise ValueError(f"network output {tuple(net.out_mean.shape)} does not match the metadata's "
+    if tuple(net.output_shape) != tuple(metadata.output_shape):
+        raise ValueError(f"network output {tuple(net.output_shape)} does not match the metadata's "
                          f"{metadata.output_shape}")
     net = net.eval().float().to(memory_format=torch.contiguous_format)
     x = torch.zeros(1, 3, spec.height, spec.width)

@@ -1,17 +1,30 @@
 """The perspective generator (paper III.A): a fully convolutional network, image -> n x m x 3 clouds.
 
-A small residual encoder brings the h x v x 3 image down to a 4x4 feature map; a
-1x1 convolution narrows it and a final convolution whose kernel covers the whole
-map produces the n*m*3 outputs (a "fully connected" layer written as a
-convolution, which keeps where in the image each feature was).  The output is
-de-normalized inside the network (per-coordinate mean and std of the training
-targets), so the exported ONNX model returns metres in each viewpoint frame.
+Two heads share one small residual encoder:
+
+``heatmap`` (the default, the shipped model)
+    A feature pyramid brings the encoder back to 1/8 of the input; per viewpoint
+    and keypoint a 1x1 convolution gives a heatmap logit and a depth map.  A
+    soft-argmax reads the keypoint's pixel and depth (integral regression), which
+    the fixed, calibrated camera lifts to 3-D and the viewpoint transform ``T_V``
+    carries into that viewpoint's frame.  Each viewpoint has its own head, so the n
+    clouds are n independent predictions, as in the paper; the geometry is a fixed
+    layer inside the graph and the ONNX model returns metres in each viewpoint frame.
+    Pixels are learned far faster than free 3-D coordinates: the paper's network
+    regresses them directly, which on a CPU budget stays at ~100 mm (run v0).
+
+``regression`` (the paper's literal form, run v0)
+    The encoder's 4x4 map, a 1x1 convolution and a final convolution whose kernel
+    covers the whole map produce the n*m*3 outputs, de-normalized inside the
+    network (per-coordinate mean and std of the training targets).
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -23,6 +36,9 @@ class NetConfig:
     widths: tuple[int, ...] = (32, 48, 96, 160, 256)  # one stage per halving after the stem
     blocks: tuple[int, ...] = (1, 2, 2, 2, 1)
     head_channels: int = 48
+    head: str = "heatmap"  # "heatmap" or "regression"
+    decoder_channels: int = 64
+    heatmap_stride: int = 8  # 4 is 4x the softmax work for the n*m heatmaps, too slow to train here
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -44,6 +60,19 @@ class ResBlock(nn.Module):
         y = self.act(self.bn1(self.conv1(x)))
         y = self.bn2(self.conv2(y))
         return self.act(y + (x if self.skip is None else self.skip(x)))
+
+
+def _encoder_stages(cfg: NetConfig) -> tuple[nn.Module, nn.ModuleList, list[int]]:
+    c0 = cfg.widths[0]
+    stem = nn.Sequential(nn.Conv2d(3, c0, 3, 2, 1, bias=False), nn.BatchNorm2d(c0), nn.ReLU(inplace=True))
+    stages, cin = [], c0
+    for i, (w, b) in enumerate(zip(cfg.widths, cfg.blocks, strict=True)):
+        blocks = []
+        for k in range(b):
+            blocks.append(ResBlock(cin, w, 2 if (k == 0 and i > 0) else 1))
+            cin = w
+        stages.append(nn.Sequential(*blocks))
+    return stem, nn.ModuleList(stages), list(cfg.widths)
 
 
 class PerspectiveGenerator(nn.Module):
@@ -78,6 +107,117 @@ class PerspectiveGenerator(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Normalized NCHW RGB image -> clouds (B, n, m, 3) in metres."""
         return self.forward_normalized(x) * self.out_std + self.out_mean
+
+    @property
+    def output_shape(self) -> tuple[int, int, int]:
+        return tuple(self.out_mean.shape)
+
+
+@dataclass
+class LiftGeometry:
+    """The fixed geometry the heatmap head lifts pixels with: the network-input camera and the viewpoints.
+
+    ``K``: intrinsics of the network input (the crop, resized); ``T_base_camera``: the
+    calibrated camera pose; ``T_V``: (n, 4, 4) base -> viewpoint; ``z_mean``: (m,) mean
+    camera depth of each keypoint over the training set (the depth maps regress around it).
+    """
+    K: np.ndarray
+    T_base_camera: np.ndarray
+    T_V: np.ndarray
+    z_mean: np.ndarray
+
+    @staticmethod
+    def placeholder(n_views: int, n_points: int) -> LiftGeometry:
+        """Shapes only; a checkpoint's state dict fills the values."""
+        return LiftGeometry(np.eye(3), np.eye(4), np.tile(np.eye(4), (n_views, 1, 1)), np.full(n_points, 2.5))
+
+
+class HeatmapPerspectiveGenerator(nn.Module):
+    """Encoder + feature pyramid -> per-viewpoint keypoint heatmaps and depths -> n x m x 3 clouds (metres)."""
+
+    depth_scale = 0.5  # metres per unit of the depth map
+
+    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
+        super().__init__()
+        self.cfg = cfg
+        if cfg.input_size % 2 ** len(cfg.widths):
+            raise ValueError(f"input_size {cfg.input_size} must be a multiple of {2 ** len(cfg.widths)}")
+        self.stem, self.stages, widths = _encoder_stages(cfg)
+        D = cfg.decoder_channels
+        s = cfg.heatmap_stride
+        self.first = {4: 1, 8: 2, 16: 3}.get(s)  # stage i of the encoder has stride 2 ** (i + 1)
+        if self.first is None or self.first >= len(widths):
+            raise ValueError(f"heatmap_stride {s} must be 4, 8 or 16 and above the encoder's depth")
+        # laterals from the heatmap stride to the deepest stage
+        self.lateral = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(w, D, 1, bias=False), nn.BatchNorm2d(D)) for w in widths[self.first:])
+        self.smooth = nn.ModuleList(ResBlock(D, D, 1) for _ in widths[self.first:-1])
+        n, m = cfg.n_views, cfg.n_points
+        self.head = nn.Conv2d(D, n * m * 2, 1)
+        nn.init.normal_(self.head.weight, std=1e-3)
+        nn.init.zeros_(self.head.bias)
+        H = cfg.input_size // s
+        c = torch.arange(H, dtype=torch.float32) * s + (s - 1) / 2  # centre of each cell, in input pixels
+        self.register_buffer("grid_uv", torch.stack((c.repeat(H), c.repeat_interleave(H)), 1))  # (H*H, 2) row-major
+        g = geometry
+        K = torch.as_tensor(np.asarray(g.K), dtype=torch.float32)
+        self.register_buffer("K_input", K)
+        M = np.asarray(g.T_V, dtype=np.float64) @ np.asarray(g.T_base_camera, dtype=np.float64)  # camera -> view
+        self.register_buffer("R_view_camera", torch.as_tensor(M[:, :3, :3], dtype=torch.float32))
+        self.register_buffer("t_view_camera", torch.as_tensor(M[:, :3, 3], dtype=torch.float32))
+        self.register_buffer("z_mean", torch.as_tensor(np.asarray(g.z_mean), dtype=torch.float32))
+        if self.R_view_camera.shape[0] != n or self.z_mean.shape[0] != m:
+            raise ValueError(f"geometry for {self.R_view_camera.shape[0]} views / {self.z_mean.shape[0]} points, "
+                             f"network for {n} / {m}")
+
+    @property
+    def output_shape(self) -> tuple[int, int, int]:
+        return (self.cfg.n_views, self.cfg.n_points, 3)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        f, feats = self.stem(x), []
+        for st in self.stages:
+            f = st(f)
+            feats.append(f)
+        feats = feats[self.first:]
+        p = self.lateral[-1](feats[-1])
+        for i in range(len(feats) - 2, -1, -1):
+            p = F.interpolate(p, scale_factor=2.0, mode="nearest") + self.lateral[i](feats[i])
+            p = self.smooth[i](p)
+        return p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalized NCHW RGB image -> clouds (B, n, m, 3) in metres, in each viewpoint frame."""
+        return self.lift(self.head(self.features(x)))
+
+    def lift(self, out: torch.Tensor) -> torch.Tensor:
+        """Head output (B, n*m*2, H, W): heatmap logit and depth map per view and keypoint -> clouds (B, n, m, 3)."""
+        B, _, H, W = out.shape
+        n, m = self.cfg.n_views, self.cfg.n_points
+        with torch.autocast("cpu", enabled=False):  # the geometry needs float32 (bf16 = 1 cm at 2.5 m)
+            # (B, H*W, n*m, 2): a view of a channels_last tensor, no copy
+            out = out.permute(0, 2, 3, 1).reshape(B, H * W, n * m, 2).float()
+            p = torch.softmax(out[..., 0], dim=1)
+            uv = torch.einsum("bkc,kd->bcd", p, self.grid_uv).reshape(B, n, m, 2)
+            z = self.z_mean + self.depth_scale * (p * out[..., 1]).sum(1).reshape(B, n, m)
+            K = self.K_input
+            X = torch.stack(((uv[..., 0] - K[0, 2]) / K[0, 0] * z, (uv[..., 1] - K[1, 2]) / K[1, 1] * z, z), dim=-1)
+            return X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
+
+
+def build_network(cfg: NetConfig, geometry: LiftGeometry | None = None, out_mean=None, out_std=None) -> nn.Module:
+    """The network ``cfg.head`` names; without ``geometry`` (loading a checkpoint) its buffers are placeholders."""
+    if cfg.head == "heatmap":
+        return HeatmapPerspectiveGenerator(cfg, geometry or LiftGeometry.placeholder(cfg.n_views, cfg.n_points))
+    if cfg.head == "regression":
+        return PerspectiveGenerator(cfg, out_mean, out_std)
+    raise ValueError(f"unknown head {cfg.head!r}: 'heatmap' or 'regression'")
+
+
+def camera_depths(P_base: np.ndarray, T_base_camera: np.ndarray) -> np.ndarray:
+    """Depth (camera z, m) of base-frame points (..., 3)."""
+    T = np.linalg.inv(np.asarray(T_base_camera, dtype=np.float64))
+    return P_base @ T[2, :3] + T[2, 3]
 
 
 def count_parameters(model: nn.Module) -> int:

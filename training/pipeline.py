@@ -31,7 +31,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data/train_<tool>)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
-    p.add_argument("--train-minutes", type=float, default=95.0)
+    p.add_argument("--train-minutes", type=float, default=90.0)
     p.add_argument("--name", default=None, help="model name (default: kr6r900sixx, or kr6r900sixx_<tool>)")
     p.add_argument("--model-dir", type=Path, default=SOURCE_ROOT / "models")
     p.add_argument("--report-dir", type=Path, default=None, help="evaluation output (default: reports/<name>)")
@@ -43,7 +43,7 @@ def main(argv=None):
     from .datagen import generate
     from .export import build_metadata, export_onnx
     from .robot_mesh import kr6
-    from .train import TrainConfig, compute_targets, load_training_arrays, setup_targets, train
+    from .train import TrainConfig, compute_targets, lift_geometry, load_training_arrays, setup_targets, train
 
     name = a.name or ("kr6r900sixx" if a.tool == "gripper" else f"kr6r900sixx_{a.tool}")
     data = a.data or SOURCE_ROOT / "data" / f"train_{a.tool}"
@@ -61,7 +61,7 @@ def main(argv=None):
     targets = compute_targets(model, T_V, P_initial, labels, q)
     cfg = TrainConfig(seed=a.seed, time_budget_min=a.train_minutes)
     t1 = time.time()
-    net = train(images, targets, net_cfg, cfg, run)
+    net = train(images, targets, net_cfg, cfg, run, geometry=lift_geometry(info, T_V, targets))
     t_train = time.time() - t1
     del images, targets
 

@@ -21,9 +21,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from armpose_ros.viewpoints import to_viewpoints
+from armpose_ros.viewpoints import from_viewpoints, to_viewpoints
 
-from .network import NetConfig, PerspectiveGenerator, count_parameters
+from .network import (LiftGeometry, NetConfig, PerspectiveGenerator, build_network, camera_depths,
+                      count_parameters)
 
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
@@ -40,6 +41,10 @@ class TrainConfig:
     threads: int = 2
     augment: bool = True
     time_budget_min: float = 0.0  # > 0: train for this many minutes; the learning-rate schedule runs on time
+    # image shift / scale augmentation (v0: 2 px, 3 %).  Off for the heatmap head: it reads pixels, and a
+    # shifted image with an unshifted target teaches it to blur them; the renderer's camera jitter stays.
+    shift_px: float = 0.0
+    scale: float = 0.0
 
 
 def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
@@ -50,7 +55,7 @@ def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
     return out
 
 
-def augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+def augment(x: torch.Tensor, g: torch.Generator, shift_px: float = 0.0, scale: float = 0.0) -> torch.Tensor:
     """On-the-fly augmentation of a float batch in [0, 1], (B, 3, H, W), on top of the rendered randomization."""
     B, _, H, W = x.shape
     r = lambda *s: torch.rand(*s, generator=g)  # noqa: E731
@@ -60,14 +65,14 @@ def augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     mean = x.mean((1, 2, 3), keepdim=True)
     x = mean + (x - mean) * (0.7 + 0.6 * r(B, 1, 1, 1))
     x = x * (0.75 + 0.5 * r(B, 1, 1, 1)) * (0.9 + 0.2 * r(B, 3, 1, 1))
-    # small shift and scale (calibration error the renderer's jitter does not cover)
-    theta = torch.zeros(B, 2, 3)
-    s = 1 + 0.03 * (2 * r(B) - 1)
-    theta[:, 0, 0] = s
-    theta[:, 1, 1] = s
-    theta[:, :, 2] = (2 * r(B, 2) - 1) * (2.0 * 2 / W)  # +-2 px
-    grid = F.affine_grid(theta, x.shape, align_corners=False)
-    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    if shift_px > 0 or scale > 0:  # small shift and scale (calibration error beyond the renderer's jitter)
+        theta = torch.zeros(B, 2, 3)
+        s = 1 + scale * (2 * r(B) - 1)
+        theta[:, 0, 0] = s
+        theta[:, 1, 1] = s
+        theta[:, :, 2] = (2 * r(B, 2) - 1) * (shift_px * 2 / W)
+        grid = F.affine_grid(theta, x.shape, align_corners=False)
+        x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
     # cutout: a random rectangle of random colour in half of the images (occlusions)
     for b in torch.nonzero(r(B) < 0.5).flatten().tolist():
         h, w = int(4 + r(1) * H * 0.3), int(4 + r(1) * W * 0.3)
@@ -88,8 +93,26 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
     return (x - m) / s
 
 
+def predict(net, x: torch.Tensor) -> torch.Tensor:
+    """Clouds in metres (float32) from a normalized batch, the network body in bf16 autocast."""
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        if isinstance(net, PerspectiveGenerator):
+            return net.forward_normalized(x).float() * net.out_std + net.out_mean
+        return net(x).float()
+
+
+def lift_geometry(info: dict, T_V: np.ndarray, targets: np.ndarray) -> LiftGeometry:
+    """The heatmap head's fixed geometry: the dataset's (un-jittered) input camera, ``T_V``, mean keypoint depths."""
+    from armpose_ros.camera import CameraModel
+
+    cam = CameraModel.from_dict(info["render_camera"], source="dataset manifest render_camera")
+    P_base = from_viewpoints(targets[:4000, :1], T_V[:1])[:, 0]
+    z = camera_depths(P_base, cam.T_base_camera).mean(0)
+    return LiftGeometry(cam.K, cam.T_base_camera, T_V, z)
+
+
 def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
-          resume: bool = False, log=print) -> PerspectiveGenerator:
+          resume: bool = False, log=print, geometry: LiftGeometry | None = None):
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
@@ -104,7 +127,9 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     tgt = torch.from_numpy(targets)
     mean = tgt[train_idx].mean(0)
     std = tgt[train_idx].std(0).clamp_min(1e-3)
-    net = PerspectiveGenerator(net_cfg, mean, std).to(memory_format=torch.channels_last)
+    if net_cfg.head == "heatmap" and geometry is None:
+        raise ValueError("the heatmap head needs the camera geometry (train.lift_geometry)")
+    net = build_network(net_cfg, geometry, mean, std).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(train_idx) // cfg.batch
     total = steps_per_epoch * cfg.epochs
@@ -139,11 +164,9 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
             b = order[step * cfg.batch:(step + 1) * cfg.batch]
             x = to_input(imgs[b])
             if cfg.augment:
-                x = augment(x, g)
+                x = augment(x, g, cfg.shift_px, cfg.scale)
             y = tgt[b]
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                pred_n = net.forward_normalized(normalize(x))
-            pred = pred_n.float() * net.out_std + net.out_mean
+            pred = predict(net, normalize(x))
             loss = F.smooth_l1_loss(pred, y, beta=0.01)  # metres; L1 beyond 1 cm
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -203,17 +226,14 @@ class Schedule:
 
 
 @torch.no_grad()
-def evaluate(net: PerspectiveGenerator, images: torch.Tensor, targets: torch.Tensor, batch: int = 256) -> float:
+def evaluate(net, images: torch.Tensor, targets: torch.Tensor, batch: int = 256) -> float:
     """Mean point distance (m) over a set."""
     net.eval()
     err, n = 0.0, 0
     for i in range(0, len(images), batch):
-        x = normalize(to_input(images[i:i + batch]))
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            p = net.forward_normalized(x)
-        p = p.float() * net.out_std + net.out_mean
+        p = predict(net, normalize(to_input(images[i:i + batch])))
         err += (p - targets[i:i + batch]).norm(dim=-1).mean((1, 2)).sum().item()
-        n += len(x)
+        n += len(p)
     return err / n
 
 
@@ -251,14 +271,17 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--head", default=NetConfig.head, choices=["heatmap", "regression"])
     a = p.parse_args(argv)
     images, q, info = load_training_arrays(a.data)
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
     targets = compute_targets(model, T_V, P_initial, labels, q)
+    from dataclasses import replace
+    net_cfg = replace(net_cfg, head=a.head)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                       time_budget_min=a.time_budget_min)
     t = time.time()
-    train(images, targets, net_cfg, cfg, a.out, resume=a.resume)
+    train(images, targets, net_cfg, cfg, a.out, resume=a.resume, geometry=lift_geometry(info, T_V, targets))
     (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
                                                        "net": net_cfg.to_dict(), "data": str(a.data)}, indent=1))
 
