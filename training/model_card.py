@@ -11,6 +11,22 @@ from pathlib import Path
 
 from armpose_ros.metadata import ModelMetadata
 
+HEATMAP = ("a feature pyramid to 1/{s} of the input and, per viewpoint and keypoint, a heatmap and a depth map "
+           "(1x1 convolution); a soft-argmax reads pixel and depth, the calibrated camera lifts them to 3-D and "
+           "`T_V` carries them into each viewpoint frame, all inside the ONNX graph (the n clouds come from n "
+           "independent heads). Deviation from the paper, which regresses the coordinates directly: that form "
+           "(`--head regression`, run v0 in `reports/runs/2026-12-12_v0`) reached only ~100 mm mean point error "
+           "in the same CPU budget.")
+REGRESSION = "a whole-map convolution head (fully convolutional); output de-normalized inside the graph."
+
+
+def onnx_weights(model: Path) -> int:
+    """Weights stored in the ONNX graph (batch norm folded; includes the small fixed geometry tensors)."""
+    import numpy as np
+    import onnx
+
+    return int(sum(np.prod(t.dims) for t in onnx.load(str(model)).graph.initializer))
+
 
 def card(model: Path, run: Path | None, evaluation: Path) -> str:
     md = ModelMetadata.load(model.with_suffix(".json"))
@@ -20,6 +36,8 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
     dg = tr.get("datagen_config", {})
     net = tr.get("net", {})
     jit = dg.get("camera_jitter", {})
+    tc = tr.get("train_config", {})
+    net_params = tr.get("parameters") or onnx_weights(model)
     lines = [
         f"# Model card: `{model.name}`", "",
         "Perspective generator for the KUKA KR 6 R900 sixx (paper section III.A): one 640x480 RGB image from the "
@@ -42,11 +60,13 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
         "distractors and occluders between camera and arm, robot and scene colour intensity, procedural wall "
         "and floor textures, 1-4 lights, image noise and blur; valid poses only (no self-collision, no floor "
         "contact).",
-        "- Training augmentation on top: colour, contrast, saturation, gain, +-2 px shift, +-3 % scale, cutout, "
-        "noise.", "",
+        "- Training augmentation on top: colour, contrast, saturation, gain, cutout, noise"
+        + (f", +-{tc.get('shift_px')} px shift, +-{100 * tc.get('scale', 0):.0f} % scale." if tc.get("shift_px") else
+           " (no image shift or scale: the heatmap head reads pixels)."), "",
         "## Training", "",
-        f"- Network: residual encoder, widths {net.get('widths')}, blocks {net.get('blocks')}, a whole-map "
-        "convolution head (fully convolutional); output de-normalized inside the graph.",
+        f"- Network ({net_params / 1e6:.2f} M parameters): residual encoder, widths {net.get('widths')}, blocks "
+        f"{net.get('blocks')}, " + (HEATMAP.format(s=net.get("heatmap_stride"))
+                                    if net.get("head", "regression") == "heatmap" else REGRESSION),
         f"- `python -m training.pipeline` (seed {tr.get('seed', '?')}); AdamW, batch "
         f"{tr.get('train_config', {}).get('batch', '?')}, peak lr {tr.get('train_config', {}).get('lr', '?')}, warm-up "
         f"+ cosine over a wall-time budget of {tr.get('train_config', {}).get('time_budget_min', '?')} min; bf16 "

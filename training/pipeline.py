@@ -25,6 +25,9 @@ from armpose_ros.viewpoints import default_viewpoints
 
 
 def main(argv=None):
+    from .train import reexec_with_malloc_env
+
+    reexec_with_malloc_env("training.pipeline", argv)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tool", default="gripper", choices=["gripper", "none"])
     p.add_argument("--count", type=int, default=50_000, help="training images")
@@ -34,7 +37,8 @@ def main(argv=None):
     p.add_argument("--train-minutes", type=float, default=90.0)
     p.add_argument("--name", default=None, help="model name (default: kr6r900sixx, or kr6r900sixx_<tool>)")
     p.add_argument("--model-dir", type=Path, default=SOURCE_ROOT / "models")
-    p.add_argument("--report-dir", type=Path, default=None, help="evaluation output (default: reports/<name>)")
+    p.add_argument("--report-dir", type=Path, default=None,
+                   help="evaluation output (default: reports/ for the shipped model, else reports/<name>)")
     p.add_argument("--eval-random", type=int, default=6000)
     p.add_argument("--skip-eval", action="store_true")
     p.add_argument("--workers", type=int, default=2)
@@ -74,6 +78,7 @@ def main(argv=None):
                         extra={"training": {"dataset": str(data), "images": int(len(q)), "seed": a.seed,
                                             "data_seconds": round(t_data, 1), "train_seconds": round(t_train, 1),
                                             "train_config": cfg.__dict__, "net": net_cfg.to_dict(),
+                                            "parameters": sum(p.numel() for p in net.parameters()),
                                             "datagen_config": manifest["config"],
                                             "code_version": manifest.get("code_version")}})
     onnx_path = export_onnx(net, md, a.model_dir)
@@ -84,7 +89,8 @@ def main(argv=None):
     if not a.skip_eval:
         from .evaluate import evaluate, markdown
 
-        r = evaluate(onnx_path, a.report_dir or SOURCE_ROOT / "reports" / name, a.eval_random,
+        default_report = SOURCE_ROOT / "reports" if name == "kr6r900sixx" else SOURCE_ROOT / "reports" / name
+        r = evaluate(onnx_path, a.report_dir or default_report, a.eval_random,
                      torch_checkpoint=run / f"{name}.pt")
         print(markdown(r))
 

@@ -23,8 +23,7 @@ import torch.nn.functional as F
 
 from armpose_ros.viewpoints import from_viewpoints, to_viewpoints
 
-from .network import (LiftGeometry, NetConfig, PerspectiveGenerator, build_network, camera_depths,
-                      count_parameters)
+from .network import LiftGeometry, NetConfig, PerspectiveGenerator, build_network, camera_depths, count_parameters
 
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
@@ -259,7 +258,25 @@ def plot_curves(csv_path: Path, png: Path) -> None:
     plt.close(fig)
 
 
+# glibc serves every allocation above 32 MB (the heatmap batches) with a fresh mmap, so each training
+# step page-faults ~1 GB/s and half the CPU time went to the kernel; keeping big blocks in the heap made
+# training 1.5x faster here.  These must be set before the process starts, hence the re-exec.
+MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(100 * 2 ** 30), "MALLOC_TOP_PAD_": str(2 ** 30)}
+
+
+def reexec_with_malloc_env(module: str, argv=None) -> None:
+    """Restart ``python -m module`` with :data:`MALLOC_ENV` unless it is set (a no-op on a second pass)."""
+    import os
+    import sys
+
+    if all(os.environ.get(k) == v for k, v in MALLOC_ENV.items()) or os.environ.get("ARMPOSE_NO_REEXEC"):
+        return
+    args = sys.argv[1:] if argv is None else list(argv)
+    os.execve(sys.executable, [sys.executable, "-m", module, *args], {**os.environ, **MALLOC_ENV})
+
+
 def main(argv=None):
+    reexec_with_malloc_env("training.train", argv)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, type=Path, help="dataset folder written by training.datagen")
     p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, log.csv, curves.png")
