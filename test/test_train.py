@@ -21,7 +21,9 @@ def test_train_reduces_error_and_resumes(tiny_data, tmp_path, head):
         TrainConfig,
         compute_targets,
         evaluate,
+        image_targets,
         lift_geometry,
+        load_labels,
         load_training_arrays,
         setup_targets,
         to_input,
@@ -38,7 +40,9 @@ def test_train_reduces_error_and_resumes(tiny_data, tmp_path, head):
     geometry = lift_geometry(info, T_V, targets)
     assert geometry.z_mean.shape == (40,) and np.all((geometry.z_mean > 1.0) & (geometry.z_mean < 4.0))
     cfg = TrainConfig(epochs=3, batch=16, lr=3e-3, val_fraction=0.2)
-    net = train(images, targets, net_cfg, cfg, tmp_path, log=lambda *a: None, geometry=geometry)
+    lab = load_labels(tiny_data)
+    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    net = train(images, targets, net_cfg, cfg, tmp_path, log=lambda *a: None, geometry=geometry, uv_targets=uv)
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert len(rows) == 3
     # a network that predicts the mean cloud has an error of this size; training must do better than the start
@@ -101,3 +105,31 @@ def test_heatmap_head_lifts_a_peak_to_its_3d_point():
     assert np.abs(P_views - to_viewpoints(P_base, T_V)).max() < 1e-4
     # and the camera projects the lifted base-frame points back onto the peaks' pixels
     assert np.abs(cam_in.project(P_base).uv - np.stack([u, v], 1)).max() < 1e-6
+
+
+def test_image_targets_land_on_the_arm_and_heatmap_targets_keep_them(tiny_data):
+    """Keypoint pixels through each image's jittered camera fall on the robot in its mask; the splat keeps them."""
+    import torch
+
+    from training.dataset import SyntheticDataset
+    from training.network import HeatmapPerspectiveGenerator, LiftGeometry, NetConfig
+    from training.train import compute_targets, image_targets, load_labels, load_training_arrays, setup_targets
+
+    images, q, info = load_training_arrays(tiny_data)
+    _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
+    targets = compute_targets(model, T_V, P_initial, labels, q)
+    lab = load_labels(tiny_data)
+    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    masks = np.concatenate([sh["masks"] for sh in SyntheticDataset(tiny_data).iter_shards(["masks"])])
+    ij = np.round(uv).astype(int)
+    inside = (ij[..., 0] >= 0) & (ij[..., 0] < 64) & (ij[..., 1] >= 0) & (ij[..., 1] < 64)
+    n, k = np.nonzero(inside)
+    on_robot = np.isin(masks[n, ij[n, k, 1], ij[n, k, 0]], np.arange(1, 8))
+    assert inside.mean() > 0.95 and on_robot.mean() > 0.6  # occluded and edge keypoints miss
+    cfg = NetConfig(input_size=64, n_points=uv.shape[1], widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1),
+                    decoder_channels=8)
+    net = HeatmapPerspectiveGenerator(cfg, LiftGeometry.placeholder(4, uv.shape[1]))
+    u = torch.from_numpy(uv[:8]).clamp(4, 59)  # inside the outermost cell centres (3.5 .. 59.5)
+    t = net.heatmap_targets(u)
+    assert torch.allclose(t.sum(1), torch.ones(8, uv.shape[1]), atol=1e-5)
+    assert torch.allclose(torch.einsum("bkm,kd->bmd", t, net.grid_uv), u, atol=1e-3)

@@ -190,8 +190,15 @@ class HeatmapPerspectiveGenerator(nn.Module):
         """Normalized NCHW RGB image -> clouds (B, n, m, 3) in metres, in each viewpoint frame."""
         return self.lift(self.head(self.features(x)))
 
+    def forward_with_logits(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clouds and the heatmap logits (B, H*W, n, m), float32, for the training's heatmap loss."""
+        return self._lift(self.head(self.features(x)))
+
     def lift(self, out: torch.Tensor) -> torch.Tensor:
         """Head output (B, n*m*2, H, W): heatmap logit and depth map per view and keypoint -> clouds (B, n, m, 3)."""
+        return self._lift(out)[0]
+
+    def _lift(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, _, H, W = out.shape
         n, m = self.cfg.n_views, self.cfg.n_points
         with torch.autocast("cpu", enabled=False):  # the geometry needs float32 (bf16 = 1 cm at 2.5 m)
@@ -202,7 +209,28 @@ class HeatmapPerspectiveGenerator(nn.Module):
             z = self.z_mean + self.depth_scale * (p * out[..., 1]).sum(1).reshape(B, n, m)
             K = self.K_input
             X = torch.stack(((uv[..., 0] - K[0, 2]) / K[0, 0] * z, (uv[..., 1] - K[1, 2]) / K[1, 1] * z, z), dim=-1)
-            return X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
+            P = X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
+            return P, out[..., 0].reshape(B, H * W, n, m)
+
+    def heatmap_targets(self, uv: torch.Tensor) -> torch.Tensor:
+        """True pixels (B, m, 2) -> (B, H*W, m) distributions whose expectation over the cell centres is ``uv``.
+
+        Bilinear splat onto the four nearest cell centres (clamped at the border).
+        """
+        s = self.cfg.heatmap_stride
+        H = self.cfg.input_size // s
+        g = ((uv - (s - 1) / 2) / s).clamp(0, H - 1 - 1e-4)
+        i0 = g.floor()
+        f = g - i0
+        i0 = i0.long()
+        B, m, _ = uv.shape
+        t = torch.zeros(B, H * H, m)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                w = (f[..., 0] if dx else 1 - f[..., 0]) * (f[..., 1] if dy else 1 - f[..., 1])
+                idx = (i0[..., 1] + dy).clamp(max=H - 1) * H + (i0[..., 0] + dx).clamp(max=H - 1)
+                t.scatter_add_(1, idx[:, None, :], w[:, None, :])
+        return t
 
 
 def build_network(cfg: NetConfig, geometry: LiftGeometry | None = None, out_mean=None, out_std=None) -> nn.Module:

@@ -47,7 +47,16 @@ def main(argv=None):
     from .datagen import generate
     from .export import build_metadata, export_onnx
     from .robot_mesh import kr6
-    from .train import TrainConfig, compute_targets, lift_geometry, load_training_arrays, setup_targets, train
+    from .train import (
+        TrainConfig,
+        compute_targets,
+        image_targets,
+        lift_geometry,
+        load_labels,
+        load_training_arrays,
+        setup_targets,
+        train,
+    )
 
     name = a.name or ("kr6r900sixx" if a.tool == "gripper" else f"kr6r900sixx_{a.tool}")
     data = a.data or SOURCE_ROOT / "data" / f"train_{a.tool}"
@@ -65,7 +74,9 @@ def main(argv=None):
     targets = compute_targets(model, T_V, P_initial, labels, q)
     cfg = TrainConfig(seed=a.seed, time_budget_min=a.train_minutes)
     t1 = time.time()
-    net = train(images, targets, net_cfg, cfg, run, geometry=lift_geometry(info, T_V, targets))
+    lab = load_labels(data)
+    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    net = train(images, targets, net_cfg, cfg, run, geometry=lift_geometry(info, T_V, targets), uv_targets=uv)
     t_train = time.time() - t1
     del images, targets
 

@@ -44,6 +44,10 @@ class TrainConfig:
     # shifted image with an unshifted target teaches it to blur them; the renderer's camera jitter stays.
     shift_px: float = 0.0
     scale: float = 0.0
+    # heatmap head: weight of the cross-entropy between each heatmap and the keypoint's true pixel (the image
+    # evidence, through the per-image jittered camera), decayed linearly to 0 so the end of the run is the
+    # 3-D loss alone.  A dense signal on every logit; the coordinate loss alone learns slowly.
+    heatmap_weight: float = 0.1
 
 
 def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
@@ -110,8 +114,17 @@ def lift_geometry(info: dict, T_V: np.ndarray, targets: np.ndarray) -> LiftGeome
     return LiftGeometry(cam.K, cam.T_base_camera, T_V, z)
 
 
+def image_targets(targets: np.ndarray, T_V: np.ndarray, K: np.ndarray, T_base_camera: np.ndarray) -> np.ndarray:
+    """Pixels (N, m, 2) of the keypoints in each training image, through that image's (jittered) camera."""
+    P = from_viewpoints(targets[:, :1], T_V[:1])[:, 0].astype(np.float64)  # (N, m, 3) base frame
+    T = np.linalg.inv(T_base_camera)
+    X = np.einsum("nij,nmj->nmi", T[:, :3, :3], P) + T[:, None, :3, 3]
+    uvw = np.einsum("nij,nmj->nmi", K, X)
+    return (uvw[..., :2] / uvw[..., 2:3]).astype(np.float32)
+
+
 def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
-          resume: bool = False, log=print, geometry: LiftGeometry | None = None):
+          resume: bool = False, log=print, geometry: LiftGeometry | None = None, uv_targets: np.ndarray | None = None):
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
@@ -124,6 +137,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     val_idx, train_idx = np.sort(perm[:n_val]), perm[n_val:]
     imgs = torch.from_numpy(images)
     tgt = torch.from_numpy(targets)
+    uvt = None if uv_targets is None else torch.from_numpy(uv_targets)
     mean = tgt[train_idx].mean(0)
     std = tgt[train_idx].std(0).clamp_min(1e-3)
     if net_cfg.head == "heatmap" and geometry is None:
@@ -165,15 +179,23 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
             if cfg.augment:
                 x = augment(x, g, cfg.shift_px, cfg.scale)
             y = tgt[b]
-            pred = predict(net, normalize(x))
-            loss = F.smooth_l1_loss(pred, y, beta=0.01)  # metres; L1 beyond 1 cm
+            frac = (time.time() - t_start) / budget_s if budget_s else step_count / total
+            w_hm = cfg.heatmap_weight * max(0.0, 1.0 - frac)
+            if uvt is not None and w_hm > 0 and hasattr(net, "forward_with_logits"):
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    pred, logits = net.forward_with_logits(normalize(x))
+                t_hm = net.heatmap_targets(uvt[b])[:, :, None, :]  # the same pixel in each view's heatmap
+                ce = -(t_hm * torch.log_softmax(logits, dim=1)).sum(1).mean()
+                loss = F.smooth_l1_loss(pred, y, beta=0.01) + w_hm * ce
+            else:
+                pred = predict(net, normalize(x))
+                loss = F.smooth_l1_loss(pred, y, beta=0.01)  # metres; L1 beyond 1 cm
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            frac = (time.time() - t_start) / budget_s if budget_s else step_count / total
             sched.apply(opt, frac)
             opt.step()
             step_count += 1
-            running += loss.item()
+            running += F.smooth_l1_loss(pred.detach(), y, beta=0.01).item()
             if frac >= 1.0:
                 done = True
                 break
@@ -298,7 +320,10 @@ def main(argv=None):
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                       time_budget_min=a.time_budget_min)
     t = time.time()
-    train(images, targets, net_cfg, cfg, a.out, resume=a.resume, geometry=lift_geometry(info, T_V, targets))
+    lab = load_labels(a.data)
+    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    train(images, targets, net_cfg, cfg, a.out, resume=a.resume, geometry=lift_geometry(info, T_V, targets),
+          uv_targets=uv)
     (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
                                                        "net": net_cfg.to_dict(), "data": str(a.data)}, indent=1))
 
@@ -317,6 +342,13 @@ def load_training_arrays(root) -> tuple[np.ndarray, np.ndarray, dict]:
     info = dict(ds.manifest)
     info["image_size"] = W
     return images, q, info
+
+
+def load_labels(root) -> dict:
+    """Per-image label arrays (q, visibility, the jittered camera K and T_base_camera, ...)."""
+    from .dataset import SyntheticDataset
+
+    return SyntheticDataset(root).labels()
 
 
 def setup_targets(info: dict, keypoints_path: Path | None):
