@@ -172,6 +172,9 @@ class PoseFitter:
       angle_tolerance: the confidence is P(|error| < angle_tolerance); a scalar or (dof,).
       min_support: robust point count below which the confidence is scaled down.
       allow_unobserved: return joints with too few points at q_ref with confidence 0, not raise.
+      residual_metric: (3, 3) matrix A; the refinement minimizes |A (posed - predicted)| instead of the
+        Euclidean distance.  :func:`camera_depth_metric` down-weights the camera's depth axis, along
+        which a monocular prediction errs most.
 
     Internally the points are sorted by the joint that carries them, so every per-link
     operation works on contiguous slices; inputs and outputs keep the caller's order.
@@ -182,7 +185,7 @@ class PoseFitter:
                  reestimate_sweeps: int = 1, final_sweeps: int = 6, max_iterations: int = 50, min_keep: int = 3,
                  min_points: int = 3, refine_scale: float = 0.02, refine_max_nfev: int = 20, refine_tol: float = 1e-6,
                  sigma_floor: float = 0.001, angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE, min_support: float = 5.0,
-                 allow_unobserved: bool = False, downstream: bool = True):
+                 allow_unobserved: bool = False, downstream: bool = True, residual_metric=None):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if not 0.0 < drop_ratio <= 1.0:
@@ -194,6 +197,7 @@ class PoseFitter:
                              "min_keep and min_points >= 1")
         self.model = model
         self.mode = mode
+        self.metric = None if residual_metric is None else np.asarray(residual_metric, dtype=float).reshape(3, 3)
         self.max_error = float(max_error)
         self.drop_ratio = float(drop_ratio)
         self.sweeps = int(sweeps)
@@ -651,12 +655,18 @@ class PoseFitter:
                 cache.update(key=key, F=F, Pm=self._pose_s(F))
             return cache["F"], cache["Pm"]
 
+        A = self.metric
+
         def fun(x):
-            return evaluate(x)[1][idx].ravel() - target
+            d = evaluate(x)[1][idx].ravel() - target
+            return d if A is None else (d.reshape(-1, 3) @ A.T).ravel()
 
         def jac(x):
             F, Pm = evaluate(x)
-            return self._jac_s(F, Pm)[idx].reshape(-1, self.dof)
+            J = self._jac_s(F, Pm)[idx]
+            if A is not None:
+                J = np.einsum("ij,kjd->kid", A, J)
+            return J.reshape(-1, self.dof)
 
         lo, hi = self._lower.copy(), self._upper.copy()
         x0 = np.clip(q, lo, hi)
@@ -735,6 +745,12 @@ class PoseFitter:
                          observed=obs, iterations=it, nfev=nfev, mode=mode)
 
 
+def camera_depth_metric(T_base_camera, depth_weight: float) -> np.ndarray:
+    """Residual metric for :class:`PoseFitter` that weighs the camera's depth axis by ``depth_weight``."""
+    R = np.asarray(T_base_camera, dtype=float)[:3, :3]  # camera axes in the base frame
+    return np.diag([1.0, 1.0, float(depth_weight)]) @ R.T
+
+
 def corrupt(P: np.ndarray, rng: np.random.Generator, noise: float = 0.005, outlier_fraction: float = 0.3,
             near: tuple[float, float] = (0.05, 0.5),
             box: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-1.0, -1.0, 0.0), (1.0, 1.0, 1.4))):
@@ -763,4 +779,4 @@ def corrupt(P: np.ndarray, rng: np.random.Generator, noise: float = 0.005, outli
     return out, is_out
 
 
-__all__ = ["FitResult", "PoseFitter", "MODES", "corrupt"]
+__all__ = ["FitResult", "PoseFitter", "MODES", "camera_depth_metric", "corrupt"]

@@ -243,3 +243,29 @@ def test_invalid_input_is_a_clear_error(kp):
             PoseFitter(m, *args)
     with pytest.raises(ValueError, match="T_V"):
         PoseFitter(m, P0, lab, T_V=np.eye(4))
+
+
+def test_depth_metric_resists_noise_along_the_camera_axis(kp, rng):
+    """Monocular clouds err most along the camera's depth axis; the metric that down-weights it fits better."""
+    from armpose_ros.camera import CameraModel
+    from armpose_ros.fitting import camera_depth_metric
+    from armpose_ros.paths import data_file
+
+    _tool, m, P0, lab = kp
+    T = CameraModel.from_yaml(data_file("config", "camera.yaml")).T_base_camera
+    A = camera_depth_metric(T, 0.2)
+    np.testing.assert_allclose(A @ T[:3, 2], [0, 0, 0.2], atol=1e-12)  # the optical axis, scaled
+    np.testing.assert_allclose(A @ T[:3, 0], [1, 0, 0], atol=1e-12)
+    plain = PoseFitter(m, P0, lab, mode="refine")
+    weighted = PoseFitter(m, P0, lab, mode="refine", residual_metric=A)
+    q = poses(m, 20, rng)
+    err_plain, err_weighted = [], []
+    for qi in q:
+        P = m.pose_points(qi, P0, lab)
+        P = P + rng.normal(scale=0.04, size=(len(P), 1)) * T[:3, 2] + rng.normal(scale=0.003, size=P.shape)
+        err_plain.append(np.abs(wrap(plain.fit(P).q - qi))[:3].max())
+        err_weighted.append(np.abs(wrap(weighted.fit(P).q - qi))[:3].max())
+    assert np.median(err_weighted) < 0.7 * np.median(err_plain), (np.median(err_weighted), np.median(err_plain))
+    # noise-free clouds are still recovered exactly
+    P = m.pose_points(q[0], P0, lab)
+    assert np.abs(weighted.fit(P).q - q[0]).max() < 1e-6

@@ -37,7 +37,8 @@ PAPER_TABLE_II = {  # link: {visibility %: RMSE deg}
     4: {30: 41.2, 50: 16.1, 70: 7.4}, 5: {30: 34.1, 50: 10.1, 70: 6.1}, 6: {30: 88.7, 50: 56.7, 70: 22.1},
 }
 BINS = {"30": (0.20, 0.40), "50": (0.40, 0.60), "70": (0.60, 0.80), ">90": (0.90, 1.01)}
-MODES = ("paper", "refine")
+MODES = ("paper", "refine", "refine_depth")  # refine_depth: refine with the camera's depth axis weighted 0.3
+DEPTH_WEIGHT = 0.3
 TEST_SEED_BASE = 1_000_003  # training uses small seeds; evaluation seeds are disjoint by construction
 
 
@@ -189,8 +190,11 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     runtime = PerspectiveGeneratorRuntime(model_path, threads=2)
     md = runtime.metadata
     kp = md.keypoints
-    fitters = {m: PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode=m, allow_unobserved=True)
-               for m in MODES}
+    from armpose_ros.fitting import camera_depth_metric
+
+    metric = {"refine_depth": camera_depth_metric(md.camera.T_base_camera, DEPTH_WEIGHT)}
+    fitters = {m: PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode=m.split("_")[0], allow_unobserved=True,
+                             residual_metric=metric.get(m)) for m in MODES}
     tool = md.tool.name
     renderer = TestRenderer(tool, seed)
     checker = PoseChecker(tool)
