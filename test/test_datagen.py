@@ -142,6 +142,32 @@ def test_same_seed_same_dataset_whatever_the_workers(dataset, tmp_path):
         generate(tmp_path / "b", 4, seed=3, progress=False)
 
 
+def test_resume_extends_a_dataset_keeping_its_shards(dataset, tmp_path):
+    """A complete dataset grown to more images keeps its shards untouched and equals a fresh one."""
+    import shutil
+
+    from training.datagen import generate
+    from training.dataset import SyntheticDataset
+
+    src, _ = dataset  # 5 images, seed 3, shards of 2: two full shards and one of 1, which is re-rendered
+    grown = tmp_path / "grown"
+    shutil.copytree(src, grown)
+    before = {p.name: p.stat().st_mtime_ns for p in sorted(grown.glob("shard_*.npz"))[:2]}
+    m = generate(grown, 8, seed=3, workers=1, overrides=SMALL, progress=False, resume=True)
+    assert m["count"] == 8 and len(m["shards"]) == 4
+    assert {p.name: p.stat().st_mtime_ns for p in grown.glob("shard_*.npz") if p.name in before} == before
+    assert len(before) == 2
+    fresh = generate(tmp_path / "fresh", 8, seed=3, workers=1, overrides=SMALL, progress=False)
+    a, b = SyntheticDataset(grown), SyntheticDataset(tmp_path / "fresh")
+    for i in (0, 5, 6, 7):
+        for k in ("image", "q", "K"):
+            np.testing.assert_array_equal(a[i][k], b[i][k])
+    assert fresh["count"] == 8
+    # another seed is still refused
+    with pytest.raises(FileExistsError):
+        generate(grown, 8, seed=4, overrides=SMALL, progress=False, resume=True)
+
+
 def test_contact_sheet_from_dataset(dataset, tmp_path):
     from training.contact_sheet import main
 

@@ -353,7 +353,9 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
     ``config``: a path to a datagen YAML, a :class:`DatagenConfig`, or None (the package's
     ``config/datagen.yaml``).  ``workers`` > 1 uses that many processes (spawned, one
     renderer each).  ``resume`` keeps complete shards of an interrupted run with the same
-    config and seed.  All configuration errors are raised before any rendering.
+    config and seed, and extends (or shortens) a complete dataset of the same config and seed
+    to ``count``: image i depends only on (seed, i), so its full shards are kept as they are.
+    All configuration errors are raised before any rendering.
     """
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count <= 0:
         raise ConfigError(f"count must be a positive integer, got {count!r}")
@@ -368,12 +370,15 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
     out = Path(out)
     manifest_path = out / "manifest.json"
     key = {"config": cfg.to_dict(), "seed": int(seed), "count": int(count)}
+    reuse: dict[int, dict] = {}
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         same = {"config": old.get("config"), "seed": old.get("seed"), "count": old.get("count")} == key
         if resume and same:
             return old  # already complete
-        if not overwrite:
+        if resume and old.get("config") == key["config"] and old.get("seed") == key["seed"]:
+            reuse = {int(sh["shard"]): sh for sh in old.get("shards", [])}  # extend: keep the matching shards
+        elif not overwrite:
             raise FileExistsError(f"{manifest_path} exists" + (" with another config / seed / count" if resume else "")
                                   + ": pass overwrite=True (--overwrite) or choose another folder")
         manifest_path.unlink()
@@ -387,6 +392,15 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
             p = out / shard_name(k)
             if p.exists():  # shards are renamed into place only when complete
                 done[k] = {"shard": k, "file": p.name, "start": s, "count": n, "bytes": p.stat().st_size}
+    elif reuse:
+        for k, s, n in plan:
+            sh = reuse.get(k)
+            if sh and (sh["start"], sh["count"]) == (s, n) and (out / sh["file"]).exists():
+                done[k] = sh
+        keep = {done[k]["file"] for k in done}
+        for p in list(out.glob("shard_*.npz")):
+            if p.name not in keep:
+                p.unlink()
     else:
         for p in list(out.glob("shard_*.npz")) + list(out.glob("shard_*.tmp.npz")):
             p.unlink()
