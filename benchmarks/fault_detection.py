@@ -103,16 +103,10 @@ def run(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from armpose_ros.replay import copy_bag
     from armpose_ros.score import score
-    from training.bagrun import run_session, shipped_model
+    from training.bagrun import benchmark_model_and_out, run_session
     from training.scenario import build_bag, load_scenario
 
-    shipped = args.estimator == "model" and args.model is None
-    out = Path(args.out) if args.out else RESULTS
-    if not shipped and out.resolve() == RESULTS.resolve():
-        sys.exit("benchmarks/results is for the shipped model only: pass --out for another estimator or model")
-    model = Path(args.model) if args.model else shipped_model()
-    if args.estimator == "model" and not model.is_file():
-        sys.exit(f"model {model} not found")
+    model, out = benchmark_model_and_out(args.estimator, args.model, args.out, RESULTS)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     if args.quick:

@@ -158,17 +158,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from training.bagrun import Session, shipped_model
+    from training.bagrun import Session, benchmark_model_and_out
     from training.demo import ensure_bag
     from training.scenario import load_scenario
 
-    shipped = a.estimator == "model" and a.model is None
-    out = Path(a.out) if a.out else RESULTS
-    if not shipped and out.resolve() == RESULTS.resolve():
-        sys.exit("benchmarks/results is for the shipped model only: pass --out for another estimator or model")
-    model = Path(a.model) if a.model else shipped_model()
-    if a.estimator == "model" and not model.is_file():
-        sys.exit(f"model {model} not found")
+    model, out = benchmark_model_and_out(a.estimator, a.model, a.out, RESULTS)
     bag, _ = ensure_bag(a.scenario, Path(a.bag), a.workers)
     sc = load_scenario(a.scenario)
     domain = random.SystemRandom().randint(1, 100)

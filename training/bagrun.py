@@ -92,6 +92,22 @@ def shipped_model() -> Path:
     return data_file("models", "kr6r900sixx.onnx")
 
 
+def benchmark_model_and_out(estimator: str, model, out, results: Path) -> tuple[Path, Path]:
+    """The model a benchmark runs and where its results go; exits with a clear message when the
+    shipped-results folder would get another estimator's figures or the model file is missing."""
+    import sys
+
+    shipped = estimator == "model" and model is None
+    out = Path(out) if out else results
+    if not shipped and out.resolve() == results.resolve():
+        sys.exit(f"{results.parent.name}/{results.name} is for the shipped model only: "
+                 "pass --out for another estimator or model")
+    model = Path(model) if model else shipped_model()
+    if estimator == "model" and not model.is_file():
+        sys.exit(f"model {model} not found")
+    return model, out
+
+
 def make_estimator(kind, bag=None, model_path=None):
     """None (the node loads ``model_path`` / the shipped model itself), an :class:`OracleEstimator`,
     or the object given."""
