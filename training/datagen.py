@@ -521,7 +521,9 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=None, help="datagen YAML (default: config/datagen.yaml)")
     ap.add_argument("--set", action="append", default=[], type=parse_override, metavar="SECTION.KEY=VALUE",
                     help="override a config value, e.g. --set render.width=160 --set distractors.enabled=false")
-    ap.add_argument("--resume", action="store_true", help="keep complete shards of an interrupted identical run")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep complete shards of an interrupted identical run, or extend a dataset of the same "
+                         "config and seed")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
