@@ -15,7 +15,7 @@ from training.export import build_metadata, export_onnx
 from training.network import LiftGeometry, NetConfig, PerspectiveGenerator, build_network
 
 
-@pytest.fixture(scope="module", params=["heatmap", "regression"])
+@pytest.fixture(scope="module", params=["heatmap", "coord", "regression"])
 def exported(tmp_path_factory, request):
     from training.robot_mesh import kr6
     desc, tool, cloud = kr6("gripper")
@@ -24,10 +24,12 @@ def exported(tmp_path_factory, request):
     torch.manual_seed(0)
     mean, std = torch.randn(4, len(idx), 3), torch.rand(4, len(idx), 3) + 0.1
     cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
-    if request.param == "heatmap":  # the shipped form: camera lifting and viewpoint transforms inside the graph
+    if request.param != "regression":  # camera lifting and viewpoint transforms inside the graph
         cam_in = crop_camera(cam, workspace_crop(cam), (64, 64))
         geo = LiftGeometry(cam_in.K, cam_in.T_base_camera, stack_T_V(default_viewpoints(4)), np.full(len(idx), 2.4))
-        net = build_network(replace(cfg, decoder_channels=8), geo)
+        net = build_network(replace(cfg, decoder_channels=8, head=request.param), geo)
+        for p in net.parameters():  # away from the near-uniform start, so the soft-argmaxes are not all at the centre
+            torch.nn.init.normal_(p, std=0.3)
     else:
         net = PerspectiveGenerator(cfg, mean, std)
     with torch.no_grad():  # non-trivial batch-norm statistics
@@ -68,3 +70,11 @@ def test_runtime_preprocess_and_errors(exported, tmp_path):
         rt(np.zeros((240, 320, 3), np.uint8))
     with pytest.raises(FileNotFoundError):
         PerspectiveGeneratorRuntime(tmp_path / "missing.onnx")
+
+
+def test_model_card_describes_each_head():
+    from training.model_card import head_text
+
+    assert "1/8" in head_text({"head": "heatmap", "heatmap_stride": 8})
+    assert "2 bins per pixel" in head_text({"head": "coord", "heatmap_stride": 8, "coord_bins_per_px": 2})
+    assert "whole-map" in head_text({})  # v0 metadata has no head field: the regression head

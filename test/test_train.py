@@ -14,7 +14,7 @@ def tiny_data(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("head", ["heatmap", "regression"])
+@pytest.mark.parametrize("head", ["heatmap", "coord", "regression"])
 def test_train_reduces_error_and_resumes(tiny_data, tmp_path, head):
     from training.network import NetConfig
     from training.train import (
@@ -133,3 +133,44 @@ def test_image_targets_land_on_the_arm_and_heatmap_targets_keep_them(tiny_data):
     t = net.heatmap_targets(u)
     assert torch.allclose(t.sum(1), torch.ones(8, uv.shape[1]), atol=1e-5)
     assert torch.allclose(torch.einsum("bkm,kd->bmd", t, net.grid_uv), u, atol=1e-3)
+
+
+def test_coord_head_lifts_sharp_bins_to_their_3d_points():
+    """Sharp column/row distributions and per-view depths lift to the points the camera sees; the splat is exact."""
+    import torch
+
+    from armpose_ros.camera import CameraModel
+    from armpose_ros.paths import data_file
+    from armpose_ros.preprocess import crop_camera, workspace_crop
+    from armpose_ros.viewpoints import default_viewpoints, stack_T_V, to_viewpoints
+    from training.network import CoordPerspectiveGenerator, LiftGeometry, NetConfig, _splat_1d
+
+    cam = CameraModel.from_yaml(data_file("config", "camera.yaml"))
+    cam_in = crop_camera(cam, workspace_crop(cam), (64, 64))
+    T_V = stack_T_V(default_viewpoints(4))
+    m, k = 5, 2
+    z_mean = np.full(m, 2.4)
+    cfg = NetConfig(input_size=64, n_points=m, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), decoder_channels=8,
+                    head="coord", coord_bins_per_px=k)
+    net = CoordPerspectiveGenerator(cfg, LiftGeometry(cam_in.K, cam_in.T_base_camera, T_V, z_mean)).eval()
+    rng = np.random.default_rng(2)
+    bx, by = rng.integers(0, 64 * k, m), rng.integers(0, 64 * k, m)
+    lx, ly = torch.zeros(1, m, 64 * k), torch.zeros(1, m, 64 * k)
+    lx[0, np.arange(m), bx] = 60.0
+    ly[0, np.arange(m), by] = 60.0
+    depth = rng.uniform(-0.4, 0.4, (m, 4))  # per keypoint and view: z = z_mean + 0.5 * depth
+    P_views = net._lift_coord(lx, ly, torch.tensor(depth[None], dtype=torch.float32)).numpy()[0]
+    u, v = (bx + 0.5) / k - 0.5, (by + 0.5) / k - 0.5  # bin centres in input pixels
+    K = cam_in.K
+    for view in range(4):
+        z = z_mean + 0.5 * depth[:, view]
+        X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+        P_base = X @ cam_in.T_base_camera[:3, :3].T + cam_in.T_base_camera[:3, 3]
+        assert np.abs(P_views[view] - to_viewpoints(P_base, T_V)[view]).max() < 1e-4
+    # the 1-D training targets are distributions whose expectation is the true pixel
+    x = torch.tensor([[0.0, 10.3, 31.77, 63.0]])
+    t = _splat_1d(x, 64 * k, k)
+    assert torch.allclose(t.sum(-1), torch.ones(1, 4)) and torch.allclose(t @ net.bin_px, x, atol=1e-4)
+    # and the loss is lowest at the truth
+    lt = torch.log(t.clamp_min(1e-9))
+    assert net.heatmap_loss((lt, lt), torch.stack([x, x], -1)) < net.heatmap_loss((lt, lt), torch.stack([x + 2, x], -1))

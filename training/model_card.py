@@ -17,7 +17,23 @@ HEATMAP = ("a feature pyramid to 1/{s} of the input and, per viewpoint and keypo
            "independent heads). Deviation from the paper, which regresses the coordinates directly: that form "
            "(`--head regression`, run v0 in `reports/runs/2026-12-12_v0`) reached only ~100 mm mean point error "
            "in the same CPU budget.")
+COORD = ("a feature pyramid to 1/{s} of the input; per keypoint a small map, flattened, and a shared MLP give a "
+         "distribution over the image columns and one over the rows ({k} bins per pixel; SimCC-style coordinate "
+         "classification) and one depth per viewpoint; 1-D soft-argmaxes read the pixel, the calibrated camera lifts "
+         "it to 3-D and `T_V` carries it into each viewpoint frame, all inside the ONNX graph. The pixel is shared "
+         "by the n viewpoints (one camera sees one point), each keeps its own depth. Deviation from the paper, which "
+         "regresses the coordinates directly: that form (`--head regression`, run v0 in "
+         "`reports/runs/2026-12-12_v0`) reached only ~100 mm mean point error in the same CPU budget.")
 REGRESSION = "a whole-map convolution head (fully convolutional); output de-normalized inside the graph."
+
+
+def head_text(net: dict) -> str:
+    head = net.get("head", "regression")  # v0 metadata predates `head`
+    if head == "heatmap":
+        return HEATMAP.format(s=net.get("heatmap_stride"))
+    if head == "coord":
+        return COORD.format(s=net.get("heatmap_stride"), k=net.get("coord_bins_per_px"))
+    return REGRESSION
 
 
 def onnx_weights(model: Path) -> int:
@@ -62,11 +78,10 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
         "contact).",
         "- Training augmentation on top: colour, contrast, saturation, gain, cutout, noise"
         + (f", +-{tc.get('shift_px')} px shift, +-{100 * tc.get('scale', 0):.0f} % scale." if tc.get("shift_px") else
-           " (no image shift or scale: the heatmap head reads pixels)."), "",
+           " (no image shift or scale: the head reads pixels)."), "",
         "## Training", "",
         f"- Network ({net_params / 1e6:.2f} M parameters): residual encoder, widths {net.get('widths')}, blocks "
-        f"{net.get('blocks')}, " + (HEATMAP.format(s=net.get("heatmap_stride"))
-                                    if net.get("head", "regression") == "heatmap" else REGRESSION),
+        f"{net.get('blocks')}, " + head_text(net),
         f"- `python -m training.pipeline` (seed {tr.get('seed', '?')}); AdamW, batch "
         f"{tr.get('train_config', {}).get('batch', '?')}, peak lr {tr.get('train_config', {}).get('lr', '?')}, warm-up "
         f"+ cosine over a wall-time budget of {tr.get('train_config', {}).get('time_budget_min', '?')} min; bf16 "

@@ -13,6 +13,17 @@ Two heads share one small residual encoder:
     Pixels are learned far faster than free 3-D coordinates: the paper's network
     regresses them directly, which on a CPU budget stays at ~100 mm (run v0).
 
+``coord`` (coordinate classification, SimCC / RTMPose style)
+    The same pyramid feature map (1/8); per keypoint a 1x1 convolution gives a small
+    map, flattened into one feature vector; a shared MLP turns it into a
+    distribution over the image columns and one over the rows (``coord_bins_per_px``
+    bins per input pixel) and one depth per viewpoint.  The 1-D soft-argmaxes read
+    sub-pixel positions without a full-resolution heatmap for every keypoint: a stride-4
+    heatmap is 3-5x the training time here.  The pixel is shared by the n viewpoints
+    (it is one point seen by one camera: separate heatmaps per view only repeat it,
+    measured on run v1: the four views' errors agree to 0.1 mm); each viewpoint keeps
+    its own depth, then the same fixed lifting as the heatmap head.
+
 ``regression`` (the paper's literal form, run v0)
     The encoder's 4x4 map, a 1x1 convolution and a final convolution whose kernel
     covers the whole map produce the n*m*3 outputs, de-normalized inside the
@@ -39,6 +50,8 @@ class NetConfig:
     head: str = "heatmap"  # "heatmap" or "regression"
     decoder_channels: int = 64
     heatmap_stride: int = 8  # 4 is 4x the softmax work for the n*m heatmaps, too slow to train here
+    coord_bins_per_px: int = 2  # coord head: bins per input pixel along each image axis
+    coord_hidden: int = 256  # coord head: width of the shared per-keypoint MLP
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -212,6 +225,11 @@ class HeatmapPerspectiveGenerator(nn.Module):
             P = X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
             return P, out[..., 0].reshape(B, H * W, n, m)
 
+    def heatmap_loss(self, logits: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of each view's heatmap (``forward_with_logits`` logits) against the true pixels (B, m, 2)."""
+        t = self.heatmap_targets(uv)[:, :, None, :]  # the same pixel in each view's heatmap
+        return -(t * torch.log_softmax(logits, dim=1)).sum(1).mean()
+
     def heatmap_targets(self, uv: torch.Tensor) -> torch.Tensor:
         """True pixels (B, m, 2) -> (B, H*W, m) distributions whose expectation over the cell centres is ``uv``.
 
@@ -233,13 +251,78 @@ class HeatmapPerspectiveGenerator(nn.Module):
         return t
 
 
+def _splat_1d(x: torch.Tensor, n_bins: int, per_px: int) -> torch.Tensor:
+    """Coordinates (...,) in input pixels -> (..., n_bins) two-bin distributions whose expectation is ``x``."""
+    g = ((x + 0.5) * per_px - 0.5).clamp(0, n_bins - 1 - 1e-4)
+    i0 = g.floor()
+    f = g - i0
+    t = torch.zeros(*x.shape, n_bins)
+    i0 = i0.long()[..., None]
+    t.scatter_add_(-1, i0, (1 - f)[..., None])
+    t.scatter_add_(-1, (i0 + 1).clamp(max=n_bins - 1), f[..., None])
+    return t
+
+
+class CoordPerspectiveGenerator(HeatmapPerspectiveGenerator):
+    """Encoder + feature pyramid -> per-keypoint column/row distributions and per-view depths -> clouds (metres)."""
+
+    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
+        super().__init__(cfg, geometry)
+        n, m, D, c = cfg.n_views, cfg.n_points, cfg.decoder_channels, 2
+        H = cfg.input_size // cfg.heatmap_stride
+        self.n_bins = cfg.input_size * cfg.coord_bins_per_px
+        del self.head, self.grid_uv
+        self.keypoint_maps = nn.Conv2d(D, m * c, 1)
+        self.mlp = nn.Sequential(nn.Linear(c * H * H, cfg.coord_hidden), nn.LayerNorm(cfg.coord_hidden), nn.GELU())
+        self.out_x = nn.Linear(cfg.coord_hidden, self.n_bins)
+        self.out_y = nn.Linear(cfg.coord_hidden, self.n_bins)
+        self.out_z = nn.Linear(cfg.coord_hidden, n)
+        for lin in (self.out_x, self.out_y, self.out_z):
+            nn.init.normal_(lin.weight, std=1e-3)
+            nn.init.zeros_(lin.bias)
+        k = cfg.coord_bins_per_px
+        self.register_buffer("bin_px", (torch.arange(self.n_bins, dtype=torch.float32) + 0.5) / k - 0.5)
+
+    def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f = self.keypoint_maps(self.features(x))  # (B, m*c, H, W)
+        B = f.shape[0]
+        h = self.mlp(f.reshape(B, self.cfg.n_points, -1))  # (B, m, hidden)
+        return self.out_x(h), self.out_y(h), self.out_z(h)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._lift_coord(*self._heads(x))
+
+    def forward_with_logits(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        lx, ly, dz = self._heads(x)
+        return self._lift_coord(lx, ly, dz), (lx.float(), ly.float())
+
+    def _lift_coord(self, lx: torch.Tensor, ly: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", enabled=False):  # the geometry needs float32
+            u = torch.softmax(lx.float(), -1) @ self.bin_px  # (B, m)
+            v = torch.softmax(ly.float(), -1) @ self.bin_px
+            z = self.z_mean[:, None] + self.depth_scale * dz.float()  # (B, m, n)
+            K = self.K_input
+            X = torch.stack((((u - K[0, 2]) / K[0, 0])[..., None] * z, ((v - K[1, 2]) / K[1, 1])[..., None] * z, z),
+                            dim=-1).transpose(1, 2)  # (B, n, m, 3) camera frame
+            return X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
+
+    def heatmap_loss(self, logits: tuple[torch.Tensor, torch.Tensor], uv: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the column and row distributions against the true pixels (B, m, 2)."""
+        k, nb = self.cfg.coord_bins_per_px, self.n_bins
+        lx, ly = logits
+        return -(_splat_1d(uv[..., 0], nb, k) * torch.log_softmax(lx, -1)).sum(-1).mean() \
+            - (_splat_1d(uv[..., 1], nb, k) * torch.log_softmax(ly, -1)).sum(-1).mean()
+
+
 def build_network(cfg: NetConfig, geometry: LiftGeometry | None = None, out_mean=None, out_std=None) -> nn.Module:
     """The network ``cfg.head`` names; without ``geometry`` (loading a checkpoint) its buffers are placeholders."""
     if cfg.head == "heatmap":
         return HeatmapPerspectiveGenerator(cfg, geometry or LiftGeometry.placeholder(cfg.n_views, cfg.n_points))
+    if cfg.head == "coord":
+        return CoordPerspectiveGenerator(cfg, geometry or LiftGeometry.placeholder(cfg.n_views, cfg.n_points))
     if cfg.head == "regression":
         return PerspectiveGenerator(cfg, out_mean, out_std)
-    raise ValueError(f"unknown head {cfg.head!r}: 'heatmap' or 'regression'")
+    raise ValueError(f"unknown head {cfg.head!r}: 'heatmap', 'coord' or 'regression'")
 
 
 def camera_depths(P_base: np.ndarray, T_base_camera: np.ndarray) -> np.ndarray:

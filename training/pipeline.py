@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,8 @@ def main(argv=None):
     p.add_argument("--eval-random", type=int, default=6000)
     p.add_argument("--skip-eval", action="store_true")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--head", default=None, choices=["heatmap", "coord", "regression"],
+                   help="network head (default: training.network.NetConfig.head)")
     a = p.parse_args(argv)
 
     from .datagen import generate
@@ -71,6 +74,8 @@ def main(argv=None):
     images, q, info = load_training_arrays(data)
     kp_path = SOURCE_ROOT / "models" / f"keypoints_{a.tool}.json"
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, kp_path)
+    if a.head:
+        net_cfg = replace(net_cfg, head=a.head)
     targets = compute_targets(model, T_V, P_initial, labels, q)
     cfg = TrainConfig(seed=a.seed, time_budget_min=a.train_minutes)
     t1 = time.time()

@@ -140,7 +140,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     uvt = None if uv_targets is None else torch.from_numpy(uv_targets)
     mean = tgt[train_idx].mean(0)
     std = tgt[train_idx].std(0).clamp_min(1e-3)
-    if net_cfg.head == "heatmap" and geometry is None:
+    if net_cfg.head in ("heatmap", "coord") and geometry is None:
         raise ValueError("the heatmap head needs the camera geometry (train.lift_geometry)")
     net = build_network(net_cfg, geometry, mean, std).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -184,8 +184,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
             if uvt is not None and w_hm > 0 and hasattr(net, "forward_with_logits"):
                 with torch.autocast("cpu", dtype=torch.bfloat16):
                     pred, logits = net.forward_with_logits(normalize(x))
-                t_hm = net.heatmap_targets(uvt[b])[:, :, None, :]  # the same pixel in each view's heatmap
-                ce = -(t_hm * torch.log_softmax(logits, dim=1)).sum(1).mean()
+                ce = net.heatmap_loss(logits, uvt[b])
                 loss = F.smooth_l1_loss(pred, y, beta=0.01) + w_hm * ce
             else:
                 pred = predict(net, normalize(x))
@@ -310,7 +309,7 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--head", default=NetConfig.head, choices=["heatmap", "regression"])
+    p.add_argument("--head", default=NetConfig.head, choices=["heatmap", "coord", "regression"])
     a = p.parse_args(argv)
     images, q, info = load_training_arrays(a.data)
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
