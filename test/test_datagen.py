@@ -157,6 +157,9 @@ def test_resume_extends_a_dataset_keeping_its_shards(dataset, tmp_path):
     assert m["count"] == 8 and len(m["shards"]) == 4
     assert {p.name: p.stat().st_mtime_ns for p in grown.glob("shard_*.npz") if p.name in before} == before
     assert len(before) == 2
+    g0 = json.loads((src / "manifest.json").read_text())["generation"]
+    assert m["generation"]["reused_images"] == 4  # and the time counts them at their first rate
+    assert m["generation"]["seconds"] > g0["seconds"] * 4 / 5
     fresh = generate(tmp_path / "fresh", 8, seed=3, workers=1, overrides=SMALL, progress=False)
     a, b = SyntheticDataset(grown), SyntheticDataset(tmp_path / "fresh")
     for i in (0, 5, 6, 7):

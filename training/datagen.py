@@ -371,6 +371,7 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
     manifest_path = out / "manifest.json"
     key = {"config": cfg.to_dict(), "seed": int(seed), "count": int(count)}
     reuse: dict[int, dict] = {}
+    old_generation: dict = {}
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         same = {"config": old.get("config"), "seed": old.get("seed"), "count": old.get("count")} == key
@@ -378,6 +379,7 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
             return old  # already complete
         if resume and old.get("config") == key["config"] and old.get("seed") == key["seed"]:
             reuse = {int(sh["shard"]): sh for sh in old.get("shards", [])}  # extend: keep the matching shards
+            old_generation = {"count": int(old.get("count", 0)), **old.get("generation", {})}
         elif not overwrite:
             raise FileExistsError(f"{manifest_path} exists" + (" with another config / seed / count" if resume else "")
                                   + ": pass overwrite=True (--overwrite) or choose another folder")
@@ -443,6 +445,10 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
     finally:
         bar.close()
     elapsed = time.time() - t0
+    n_reused = sum(d["count"] for d in done.values())
+    # an extended dataset's time counts its kept images at the rate they were first rendered
+    seconds_reused = (float(old_generation.get("seconds", 0.0)) * n_reused / old_generation["count"]
+                      if reuse and old_generation.get("count") else 0.0)
 
     manifest = {
         "format": FORMAT,
@@ -465,7 +471,8 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
         "config": cfg.to_dict(),
         "code_version": code_version(),
         "versions": _versions(),
-        "generation": {"workers": int(workers), "seconds": round(elapsed, 2),
+        "generation": {"workers": int(workers), "seconds": round(seconds_reused + elapsed, 2),
+                       "reused_images": int(n_reused) if reuse else 0,
                        "images_per_second": round(len(todo) and sum(n for _, _, n in todo) / max(elapsed, 1e-9), 2),
                        "bytes": int(sum(r["bytes"] for r in results.values()))},
     }

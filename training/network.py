@@ -1,8 +1,8 @@
 """The perspective generator (paper III.A): a fully convolutional network, image -> n x m x 3 clouds.
 
-Two heads share one small residual encoder:
+Three heads share one small residual encoder:
 
-``heatmap`` (the default, the shipped model)
+``heatmap`` (run v1)
     A feature pyramid brings the encoder back to 1/8 of the input; per viewpoint
     and keypoint a 1x1 convolution gives a heatmap logit and a depth map.  A
     soft-argmax reads the keypoint's pixel and depth (integral regression), which
@@ -13,7 +13,7 @@ Two heads share one small residual encoder:
     Pixels are learned far faster than free 3-D coordinates: the paper's network
     regresses them directly, which on a CPU budget stays at ~100 mm (run v0).
 
-``coord`` (coordinate classification, SimCC / RTMPose style)
+``coord`` (the default; coordinate classification, SimCC / RTMPose style; run v2)
     The same pyramid feature map (1/8); per keypoint a 1x1 convolution gives a small
     map, flattened into one feature vector; a shared MLP turns it into a
     distribution over the image columns and one over the rows (``coord_bins_per_px``
@@ -47,7 +47,7 @@ class NetConfig:
     widths: tuple[int, ...] = (32, 48, 96, 160, 256)  # one stage per halving after the stem
     blocks: tuple[int, ...] = (1, 2, 2, 2, 1)
     head_channels: int = 48
-    head: str = "heatmap"  # "heatmap" or "regression"
+    head: str = "coord"  # "coord", "heatmap" or "regression"
     decoder_channels: int = 64
     heatmap_stride: int = 8  # 4 is 4x the softmax work for the n*m heatmaps, too slow to train here
     coord_bins_per_px: int = 2  # coord head: bins per input pixel along each image axis

@@ -31,7 +31,7 @@ def main(argv=None):
     reexec_with_malloc_env("training.pipeline", argv)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tool", default="gripper", choices=["gripper", "none"])
-    p.add_argument("--count", type=int, default=50_000, help="training images")
+    p.add_argument("--count", type=int, default=150_000, help="training images (150k: about 16 min to render)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data/train_<tool>)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
