@@ -145,10 +145,10 @@ class LiftGeometry:
         return LiftGeometry(np.eye(3), np.eye(4), np.tile(np.eye(4), (n_views, 1, 1)), np.full(n_points, 2.5))
 
 
-class HeatmapPerspectiveGenerator(nn.Module):
-    """Encoder + feature pyramid -> per-viewpoint keypoint heatmaps and depths -> n x m x 3 clouds (metres)."""
+class _PyramidLifter(nn.Module):
+    """What the heatmap and coord heads share: encoder + feature pyramid, and the fixed camera -> viewpoint lifting."""
 
-    depth_scale = 0.5  # metres per unit of the depth map
+    depth_scale = 0.5  # metres per unit of the depth output
 
     def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
         super().__init__()
@@ -166,12 +166,6 @@ class HeatmapPerspectiveGenerator(nn.Module):
             nn.Sequential(nn.Conv2d(w, D, 1, bias=False), nn.BatchNorm2d(D)) for w in widths[self.first:])
         self.smooth = nn.ModuleList(ResBlock(D, D, 1) for _ in widths[self.first:-1])
         n, m = cfg.n_views, cfg.n_points
-        self.head = nn.Conv2d(D, n * m * 2, 1)
-        nn.init.normal_(self.head.weight, std=1e-3)
-        nn.init.zeros_(self.head.bias)
-        H = cfg.input_size // s
-        c = torch.arange(H, dtype=torch.float32) * s + (s - 1) / 2  # centre of each cell, in input pixels
-        self.register_buffer("grid_uv", torch.stack((c.repeat(H), c.repeat_interleave(H)), 1))  # (H*H, 2) row-major
         g = geometry
         K = torch.as_tensor(np.asarray(g.K), dtype=torch.float32)
         self.register_buffer("K_input", K)
@@ -199,6 +193,26 @@ class HeatmapPerspectiveGenerator(nn.Module):
             p = self.smooth[i](p)
         return p
 
+    def _to_views(self, uv: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Input pixels (B, n, m, 2) and camera depths (B, n, m), float32 -> points (B, n, m, 3) in each view frame."""
+        K = self.K_input
+        X = torch.stack(((uv[..., 0] - K[0, 2]) / K[0, 0] * z, (uv[..., 1] - K[1, 2]) / K[1, 1] * z, z), dim=-1)
+        return X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
+
+
+class HeatmapPerspectiveGenerator(_PyramidLifter):
+    """Encoder + feature pyramid -> per-viewpoint keypoint heatmaps and depths -> n x m x 3 clouds (metres)."""
+
+    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
+        super().__init__(cfg, geometry)
+        n, m, s = cfg.n_views, cfg.n_points, cfg.heatmap_stride
+        self.head = nn.Conv2d(cfg.decoder_channels, n * m * 2, 1)
+        nn.init.normal_(self.head.weight, std=1e-3)
+        nn.init.zeros_(self.head.bias)
+        H = cfg.input_size // s
+        c = torch.arange(H, dtype=torch.float32) * s + (s - 1) / 2  # centre of each cell, in input pixels
+        self.register_buffer("grid_uv", torch.stack((c.repeat(H), c.repeat_interleave(H)), 1))  # (H*H, 2) row-major
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Normalized NCHW RGB image -> clouds (B, n, m, 3) in metres, in each viewpoint frame."""
         return self.lift(self.head(self.features(x)))
@@ -220,10 +234,7 @@ class HeatmapPerspectiveGenerator(nn.Module):
             p = torch.softmax(out[..., 0], dim=1)
             uv = torch.einsum("bkc,kd->bcd", p, self.grid_uv).reshape(B, n, m, 2)
             z = self.z_mean + self.depth_scale * (p * out[..., 1]).sum(1).reshape(B, n, m)
-            K = self.K_input
-            X = torch.stack(((uv[..., 0] - K[0, 2]) / K[0, 0] * z, (uv[..., 1] - K[1, 2]) / K[1, 1] * z, z), dim=-1)
-            P = X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
-            return P, out[..., 0].reshape(B, H * W, n, m)
+            return self._to_views(uv, z), out[..., 0].reshape(B, H * W, n, m)
 
     def heatmap_loss(self, logits: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         """Cross-entropy of each view's heatmap (``forward_with_logits`` logits) against the true pixels (B, m, 2)."""
@@ -263,7 +274,7 @@ def _splat_1d(x: torch.Tensor, n_bins: int, per_px: int) -> torch.Tensor:
     return t
 
 
-class CoordPerspectiveGenerator(HeatmapPerspectiveGenerator):
+class CoordPerspectiveGenerator(_PyramidLifter):
     """Encoder + feature pyramid -> per-keypoint column/row distributions and per-view depths -> clouds (metres)."""
 
     def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
@@ -271,7 +282,6 @@ class CoordPerspectiveGenerator(HeatmapPerspectiveGenerator):
         n, m, D, c = cfg.n_views, cfg.n_points, cfg.decoder_channels, 2
         H = cfg.input_size // cfg.heatmap_stride
         self.n_bins = cfg.input_size * cfg.coord_bins_per_px
-        del self.head, self.grid_uv
         self.keypoint_maps = nn.Conv2d(D, m * c, 1)
         self.mlp = nn.Sequential(nn.Linear(c * H * H, cfg.coord_hidden), nn.LayerNorm(cfg.coord_hidden), nn.GELU())
         self.out_x = nn.Linear(cfg.coord_hidden, self.n_bins)
@@ -300,11 +310,9 @@ class CoordPerspectiveGenerator(HeatmapPerspectiveGenerator):
         with torch.autocast("cpu", enabled=False):  # the geometry needs float32
             u = torch.softmax(lx.float(), -1) @ self.bin_px  # (B, m)
             v = torch.softmax(ly.float(), -1) @ self.bin_px
-            z = self.z_mean[:, None] + self.depth_scale * dz.float()  # (B, m, n)
-            K = self.K_input
-            X = torch.stack((((u - K[0, 2]) / K[0, 0])[..., None] * z, ((v - K[1, 2]) / K[1, 1])[..., None] * z, z),
-                            dim=-1).transpose(1, 2)  # (B, n, m, 3) camera frame
-            return X @ self.R_view_camera.transpose(1, 2) + self.t_view_camera[:, None, :]
+            z = self.z_mean + self.depth_scale * dz.float().transpose(1, 2)  # (B, n, m)
+            uv = torch.stack((u, v), -1)[:, None].expand(-1, z.shape[1], -1, -1)  # one pixel for every view
+            return self._to_views(uv, z)
 
     def heatmap_loss(self, logits: tuple[torch.Tensor, torch.Tensor], uv: torch.Tensor) -> torch.Tensor:
         """Cross-entropy of the column and row distributions against the true pixels (B, m, 2)."""
@@ -312,6 +320,9 @@ class CoordPerspectiveGenerator(HeatmapPerspectiveGenerator):
         lx, ly = logits
         return -(_splat_1d(uv[..., 0], nb, k) * torch.log_softmax(lx, -1)).sum(-1).mean() \
             - (_splat_1d(uv[..., 1], nb, k) * torch.log_softmax(ly, -1)).sum(-1).mean()
+
+
+HEADS = ("coord", "heatmap", "regression")
 
 
 def build_network(cfg: NetConfig, geometry: LiftGeometry | None = None, out_mean=None, out_std=None) -> nn.Module:
@@ -322,7 +333,7 @@ def build_network(cfg: NetConfig, geometry: LiftGeometry | None = None, out_mean
         return CoordPerspectiveGenerator(cfg, geometry or LiftGeometry.placeholder(cfg.n_views, cfg.n_points))
     if cfg.head == "regression":
         return PerspectiveGenerator(cfg, out_mean, out_std)
-    raise ValueError(f"unknown head {cfg.head!r}: 'heatmap', 'coord' or 'regression'")
+    raise ValueError(f"unknown head {cfg.head!r}: one of {', '.join(HEADS)}")
 
 
 def camera_depths(P_base: np.ndarray, T_base_camera: np.ndarray) -> np.ndarray:

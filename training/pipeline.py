@@ -29,6 +29,8 @@ def main(argv=None):
     from .train import reexec_with_malloc_env
 
     reexec_with_malloc_env("training.pipeline", argv)
+    from .network import HEADS
+
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tool", default="gripper", choices=["gripper", "none"])
     p.add_argument("--count", type=int, default=150_000, help="training images (150k: about 16 min to render)")
@@ -43,7 +45,7 @@ def main(argv=None):
     p.add_argument("--eval-random", type=int, default=6000)
     p.add_argument("--skip-eval", action="store_true")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--head", default=None, choices=["heatmap", "coord", "regression"],
+    p.add_argument("--head", default=None, choices=HEADS,
                    help="network head (default: training.network.NetConfig.head)")
     a = p.parse_args(argv)
 

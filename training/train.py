@@ -23,7 +23,15 @@ import torch.nn.functional as F
 
 from armpose_ros.viewpoints import from_viewpoints, to_viewpoints
 
-from .network import LiftGeometry, NetConfig, PerspectiveGenerator, build_network, camera_depths, count_parameters
+from .network import (
+    HEADS,
+    LiftGeometry,
+    NetConfig,
+    PerspectiveGenerator,
+    build_network,
+    camera_depths,
+    count_parameters,
+)
 
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
@@ -140,8 +148,8 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     uvt = None if uv_targets is None else torch.from_numpy(uv_targets)
     mean = tgt[train_idx].mean(0)
     std = tgt[train_idx].std(0).clamp_min(1e-3)
-    if net_cfg.head in ("heatmap", "coord") and geometry is None:
-        raise ValueError("the heatmap head needs the camera geometry (train.lift_geometry)")
+    if net_cfg.head != "regression" and geometry is None:
+        raise ValueError(f"the {net_cfg.head} head needs the camera geometry (train.lift_geometry)")
     net = build_network(net_cfg, geometry, mean, std).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(train_idx) // cfg.batch
@@ -309,7 +317,7 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--head", default=NetConfig.head, choices=["heatmap", "coord", "regression"])
+    p.add_argument("--head", default=NetConfig.head, choices=HEADS)
     a = p.parse_args(argv)
     images, q, info = load_training_arrays(a.data)
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
