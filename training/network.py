@@ -248,22 +248,17 @@ class HeatmapPerspectiveGenerator(_PyramidLifter):
         """
         s = self.cfg.heatmap_stride
         H = self.cfg.input_size // s
-        g = ((uv - (s - 1) / 2) / s).clamp(0, H - 1 - 1e-4)
-        i0 = g.floor()
-        f = g - i0
-        i0 = i0.long()
+        tx, ty = _splat_1d(uv[..., 0], H, 1 / s), _splat_1d(uv[..., 1], H, 1 / s)  # (B, m, H) each
         B, m, _ = uv.shape
-        t = torch.zeros(B, H * H, m)
-        for dy in (0, 1):
-            for dx in (0, 1):
-                w = (f[..., 0] if dx else 1 - f[..., 0]) * (f[..., 1] if dy else 1 - f[..., 1])
-                idx = (i0[..., 1] + dy).clamp(max=H - 1) * H + (i0[..., 0] + dx).clamp(max=H - 1)
-                t.scatter_add_(1, idx[:, None, :], w[:, None, :])
-        return t
+        return (ty[..., :, None] * tx[..., None, :]).reshape(B, m, H * H).transpose(1, 2)  # row-major cells
 
 
-def _splat_1d(x: torch.Tensor, n_bins: int, per_px: int) -> torch.Tensor:
-    """Coordinates (...,) in input pixels -> (..., n_bins) two-bin distributions whose expectation is ``x``."""
+def _splat_1d(x: torch.Tensor, n_bins: int, per_px: float) -> torch.Tensor:
+    """Coordinates (...,) in input pixels -> (..., n_bins) two-bin distributions whose expectation is ``x``.
+
+    Bin j is centred at ``(j + 0.5) / per_px - 0.5`` px (``per_px`` < 1: cells of 1 / per_px pixels, the
+    heatmap's); clamped at the border.
+    """
     g = ((x + 0.5) * per_px - 0.5).clamp(0, n_bins - 1 - 1e-4)
     i0 = g.floor()
     f = g - i0
