@@ -4,7 +4,9 @@ Pure Python (numpy, onnxruntime, scipy), no rclpy.  One frame goes through
 
 1. **preprocess**: the fixed workspace crop, resize and normalization of the model metadata;
 2. **onnx**: the perspective generator, n clouds in the viewpoint frames;
-3. **fit**: :class:`armpose_ros.fitting.PoseFitter` (average the views into ``P_predict``, the
+3. **fovea** (when the model has one): the wrist keypoints read again in a full-resolution view
+   of the wrist (:mod:`armpose_ros.fovea`);
+4. **fit**: :class:`armpose_ros.fitting.PoseFitter` (average the views into ``P_predict``, the
    paper's joint-by-joint estimator, the optimizer that drops false points, and, in ``refine``
    mode, a robust joint least squares), giving angles, confidence and the kept points.
 
@@ -150,6 +152,11 @@ class Estimator:
         clouds = self.runtime.run(x)[0]  # (n, m, 3) in the viewpoint frames
         t2 = time.perf_counter()
         P = self.fitter.average_views(clouds, self._T_V)
+        t_fovea = time.perf_counter()
+        fovea = getattr(self.runtime, "fovea", None)  # a runtime without a second stage (or a test double)
+        if fovea is not None:
+            P = fovea.refine([image_rgb], P[None])[0][0]
+        t_fovea = time.perf_counter() - t_fovea
         mask = np.isfinite(P).all(axis=1)
         q_ref = self._q_prev if (self.track and self._q_prev is not None) else None
         res = self.fitter.fit(P, mask=None if mask.all() else mask, q_ref=q_ref)
@@ -158,7 +165,7 @@ class Estimator:
         self._q_prev = q
         return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
                         points=P, residual=np.asarray(res.residual), stamp=stamp,
-                        timings={"preprocess": t1 - t0, "onnx": t2 - t1, "fit": t3 - t2},
+                        timings={"preprocess": t1 - t0, "onnx": t2 - t1, "fovea": t_fovea, "fit": t3 - t2 - t_fovea},
                         iterations=int(res.iterations), mode=str(res.mode))
 
     def reset(self) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import CameraModel
+from .fovea import FoveaSpec
 from .kinematics import RobotModel
 from .tool import Tool
 from .viewpoints import Viewpoint, stack_T_V
@@ -60,6 +61,28 @@ class Keypoints:
         return len(self.P_initial)
 
 
+@dataclass(frozen=True)
+class FoveaModel:
+    """The optional second stage (:mod:`armpose_ros.fovea`): its ONNX file (beside the main one), the fovea,
+    and which keypoints (indices into the keypoint list) it predicts, in order."""
+
+    file: str
+    spec: FoveaSpec
+    keypoint_index: tuple[int, ...]
+    input_name: str = "fovea"
+    output_name: str = "uvdz"
+
+    def to_dict(self) -> dict:
+        return {"file": self.file, "input": self.input_name, "output": self.output_name, "spec": self.spec.to_dict(),
+                "keypoint_index": list(self.keypoint_index),
+                "output_shape": [len(self.keypoint_index), 3], "output_units": "fovea px, fovea px, m"}
+
+    @staticmethod
+    def from_dict(d: dict) -> FoveaModel:
+        return FoveaModel(str(d["file"]), FoveaSpec.from_dict(d["spec"]), tuple(int(i) for i in d["keypoint_index"]),
+                          d.get("input", "fovea"), d.get("output", "uvdz"))
+
+
 @dataclass
 class ModelMetadata:
     name: str
@@ -73,9 +96,18 @@ class ModelMetadata:
     input_name: str = "image"
     output_name: str = "clouds"
     extra: dict = field(default_factory=dict)
+    fovea: FoveaModel | None = None
 
     def __post_init__(self):
         L = len(self.robot.links)
+        if self.fovea is not None:
+            idx = np.asarray(self.fovea.keypoint_index, dtype=int)
+            if len(idx) == 0 or idx.min() < 0 or idx.max() >= len(self.keypoints) or len(set(idx.tolist())) != len(idx):
+                raise ValueError(f"fovea keypoint_index must name distinct keypoints among the {len(self.keypoints)}")
+            links = {self.robot.links[i] for i in self.keypoints.labels[idx]}
+            if not links <= set(self.fovea.spec.links):
+                raise ValueError(f"fovea keypoints lie on links {sorted(links)}, not only on the fovea's "
+                                 f"{list(self.fovea.spec.links)}")
         if len(self.keypoints) and (self.keypoints.labels.min() < 0 or self.keypoints.labels.max() >= L):
             raise ValueError(f"keypoint labels must index the robot's {L} links")
         x0, y0, w, h = self.input.crop
@@ -104,6 +136,7 @@ class ModelMetadata:
             "viewpoints": [v.to_dict() for v in self.viewpoints],
             "camera": self.camera.to_dict(), "input": self.input.to_dict(),
             "keypoints": kp, "extra": self.extra,
+            **({"fovea": self.fovea.to_dict()} if self.fovea is not None else {}),
         }
 
     @staticmethod
@@ -122,7 +155,7 @@ class ModelMetadata:
                 Keypoints(np.asarray(kp["P_initial"], dtype=float), np.asarray(labels, dtype=int),
                           None if "source_index" not in kp else np.asarray(kp["source_index"])),
                 d["onnx"].get("file", ""), d["onnx"].get("input", "image"), d["onnx"].get("output", "clouds"),
-                d.get("extra", {}))
+                d.get("extra", {}), FoveaModel.from_dict(d["fovea"]) if d.get("fovea") else None)
         except KeyError as e:
             raise ValueError(f"{source}: missing key {e}") from e
         declared = tuple(d["onnx"].get("output_shape", md.output_shape))

@@ -199,7 +199,7 @@ def run(args) -> dict:
     if len(recs) < 10:
         sys.exit(f"only {len(recs)} frames were processed after the warm-up")
     stages = {}
-    for s in ("decode", "preprocess", "onnx", "fit", "publish"):
+    for s in ("decode", "preprocess", "onnx", "fovea", "fit", "publish"):
         v = np.array([r["timings"].get(s, np.nan) for r in recs]) * 1e3
         stages[s] = {"p50": pct(v, 50), "p99": pct(v, 99)}
     e2e = np.array([r["e2e"] for r in recs]) * 1e3

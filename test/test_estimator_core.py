@@ -32,7 +32,7 @@ def test_estimate_from_an_image_with_the_tiny_onnx_model(estimator):
     assert est.confidence.shape == (6,) and np.all((est.confidence >= 0) & (est.confidence <= 1))
     assert est.kept.shape == (m,) and est.kept.dtype == bool
     assert est.points.shape == (m, 3) and est.residual.shape == (m,)
-    assert set(est.timings) == {"preprocess", "onnx", "fit"} and all(v >= 0 for v in est.timings.values())
+    assert set(est.timings) == {"preprocess", "onnx", "fovea", "fit"} and all(v >= 0 for v in est.timings.values())
     assert est.mode == "refine"
     assert np.all(estimator.robot.in_limits(est.q))
     assert estimator.joint_names == [f"joint_a{i}" for i in range(1, 7)] and estimator.model_name == "tiny"

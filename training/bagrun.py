@@ -85,7 +85,7 @@ class OracleEstimator:
             if a <= s < b:
                 conf[joints] = self.occluded_confidence
         return Estimate(q=q, confidence=conf, kept=np.ones(4, bool), points=np.zeros((4, 3)), stamp=stamp,
-                        timings={"preprocess": 0.0, "onnx": 0.0, "fit": 0.0})
+                        timings={"preprocess": 0.0, "onnx": 0.0, "fovea": 0.0, "fit": 0.0})
 
 
 def shipped_model() -> Path:

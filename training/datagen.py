@@ -170,8 +170,20 @@ class SampleGenerator:
 
         self.setup, self.seed, self.cfg = setup, int(seed), setup.cfg
         r = self.cfg.render
-        self.desc, self.tool, _ = kr6(r.tool)
+        self.desc, self.tool, cloud = kr6(r.tool)
         self.model = self.desc.model
+        fv = self.cfg.fovea
+        self.fovea = None
+        if fv.enabled:
+            from armpose_ros.fovea import FoveaSpec
+
+            self.fovea = FoveaSpec(fv.size, fv.half_width_m, tuple(fv.links))
+            unknown = [n for n in fv.links if n not in self.model.link_index]
+            if unknown:
+                raise ConfigError(f"fovea.links: unknown link(s) {unknown}; the robot's: {self.model.links}")
+            sel = np.isin(cloud.labels, [self.model.link_index[n] for n in fv.links])
+            # the anchor: centroid of the dense cloud on the fovea's links (the run time uses its keypoints)
+            self._fovea_P, self._fovea_labels = cloud.P_initial[sel], cloud.labels[sel]
         self.checker = PoseChecker(r.tool, **_pose_kwargs(self.cfg))
         self.textures = make_texture_bank(self.cfg.textures, self.seed)
         ss = self.ss = int(r.supersample)
@@ -201,6 +213,38 @@ class SampleGenerator:
         K[0, 0], K[0, 1] = K[1, 1], 0.0
         return replace(self.setup.render_camera, width=W, height=H, K=K, T_base_camera=full.T_base_camera)
 
+    def _fovea_view(self, q, full: CameraModel, rng):
+        """The fovea of this image (calibrated camera frame) and the camera that renders it (the jittered one's)."""
+        from armpose_ros.fovea import FoveaView
+
+        fv = self.cfg.fovea
+        P = self.model.pose_points(q, self._fovea_P, self._fovea_labels)
+        anchor = self.setup.camera.to_camera(P.mean(axis=0))
+        big = rng.uniform() < fv.outlier_prob
+        anchor = anchor + rng.normal(size=3) * np.asarray(fv.outlier_noise_m if big else fv.anchor_noise_m)
+        anchor[2] = max(anchor[2], 0.3)
+        view = FoveaView.at(self.fovea, anchor)
+        return view, self._jittered(view, full).camera(full, self.fovea.size, self.ss)
+
+    def _jittered(self, view, full: CameraModel):
+        """The fovea that the run time's sampling of a real image from the jittered camera amounts to.
+
+        The run time maps fovea rays to pixels with the calibrated K; the jittered camera's pixel
+        there looks along ``A d`` in its own frame, ``A = K_jit^-1 K_cal`` (focal and principal
+        point error).  Near the fovea's centre that is the fovea turned to ``A z`` and zoomed by
+        f_jit / f_cal; the camera pose error is in ``full``'s pose.
+        """
+        from dataclasses import replace as dc_replace
+
+        from armpose_ros.fovea import fovea_rotation
+
+        A = np.linalg.inv(full.K) @ self.setup.camera.K
+        if np.allclose(A, np.eye(3)):
+            return view
+        K = view.K.copy()
+        K[:2, :2] *= full.K[1, 1] / self.setup.camera.K[1, 1]
+        return dc_replace(view, R=fovea_rotation(A @ view.R[:, 2]), K=K)
+
     def rng(self, index: int) -> np.random.Generator:
         return np.random.default_rng([self.seed, int(index)])
 
@@ -215,8 +259,13 @@ class SampleGenerator:
         q_sampled = self.checker.sample_one(rng)  # drawn even when q is given: the rest of the image stays the same
         q = q_sampled if q is None else np.asarray(q, dtype=float)
         full = jitter_camera(self.setup.camera, cfg.camera_jitter, rng)
-        cam_hi = self.stored_camera(full, self.ss)
         T = self.checker.link_frames(q)
+        view = None
+        if self.fovea is not None:
+            # the anchor's error from a stream of its own: the scene stays the one the same index shows without the fovea
+            view, cam_hi = self._fovea_view(q, full, np.random.default_rng([self.seed, int(index), 1]))
+        else:
+            cam_hi = self.stored_camera(full, self.ss)
         S = self.samples
         Ts = T[S.frame_index]
         robot_points = np.einsum("sij,sj->si", Ts[:, :3, :3], S.points) + Ts[:, :3, 3]
@@ -224,23 +273,34 @@ class SampleGenerator:
                              self.renderer.robot_geom_links, self.renderer.n_materials)
         frame = self.renderer.render(q, cam_hi, scene, link_frames=T)
         rgb, mask, depth = frame.rgb, frame.mask, frame.depth
-        if self.outside_hi is not None:
-            rgb[self.outside_hi] = 0
-            mask[self.outside_hi] = 0
-            depth[self.outside_hi] = np.inf
+        outside_hi, outside = self.outside_hi, self.outside
+        if view is not None:  # fovea pixels outside the real image: the run time samples zeros there
+            from armpose_ros.fovea import outside_mask
+
+            outside_hi = outside_mask(full, self._jittered(view, full), self.fovea.size * self.ss)
+            outside = outside_mask(full, self._jittered(view, full), self.fovea.size)
+        if outside_hi is not None:
+            rgb[outside_hi] = 0
+            mask[outside_hi] = 0
+            depth[outside_hi] = np.inf
         vis = link_visibility(S, T, cam_hi, depth, mask)
         if self.ss > 1:
             r, c = self.ss // 2, self.ss
             rgb = cv2.resize(rgb, (cfg.render.width, cfg.render.height), interpolation=cv2.INTER_AREA)
             mask = np.ascontiguousarray(mask[r::c, r::c])
             depth = np.ascontiguousarray(depth[r::c, r::c])
-        cam = self.stored_camera(full) if self.ss > 1 else cam_hi
+        if view is not None:
+            cam = self._jittered(view, full).camera(full, self.fovea.size)
+        else:
+            cam = self.stored_camera(full) if self.ss > 1 else cam_hi
         rgb = degrade_image(rgb, cfg.noise, cfg.blur, rng)
-        if self.outside is not None:
-            rgb[self.outside] = 0  # the runtime pads outside the real image with exact zeros
+        if outside is not None:
+            rgb[outside] = 0  # the runtime pads outside the real image with exact zeros
         out = dict(image=rgb, mask=mask, q=q, visibility=vis, K=cam.K, T_base_camera=cam.T_base_camera,
                    index=int(index), n_distractors=len(scene.distractors),
                    n_occluders=sum(o.occluder for o in scene.distractors))
+        if view is not None:  # in the *calibrated* camera's frame: what the run time knows
+            out.update(fovea_R=view.R.astype(np.float32), fovea_z0=np.float32(view.z0))
         if return_depth or cfg.render.store_depth:
             out["depth"] = depth
         return out
@@ -265,6 +325,9 @@ def stack_samples(samples: list[dict], store_depth: bool) -> dict:
     )
     if store_depth:
         out["depth_mm"] = np.stack([depth_to_mm(s["depth"]) for s in samples])
+    if "fovea_R" in samples[0]:
+        out["fovea_R"] = np.stack([s["fovea_R"] for s in samples]).astype(np.float32)
+        out["fovea_z0"] = np.array([s["fovea_z0"] for s in samples], np.float32)
     return out
 
 

@@ -20,6 +20,7 @@ import numpy as np
 from armpose_ros.viewpoints import default_viewpoints, stack_T_V, to_viewpoints
 
 LABEL_KEYS = ("q", "visibility", "K", "T_base_camera", "index", "n_distractors", "n_occluders")
+FOVEA_KEYS = ("fovea_R", "fovea_z0")  # fovea datasets (config fovea.enabled): the fovea in the calibrated camera
 
 
 class SyntheticDataset:
@@ -69,17 +70,22 @@ class SyntheticDataset:
         k, j = self.locate(int(i))
         s = self.shard(k)
         item = {"image": s["images"][j], "mask": s["masks"][j]}
-        item.update({key: s[key][j] for key in LABEL_KEYS if key in s})
+        item.update({key: s[key][j] for key in LABEL_KEYS + FOVEA_KEYS if key in s})
         if "depth_mm" in s:
             d = s["depth_mm"][j].astype(np.float32) / 1000.0
             d[d == 0] = np.inf
             item["depth"] = d
         return item
 
+    @property
+    def is_fovea(self) -> bool:
+        return bool(self.manifest.get("config", {}).get("fovea", {}).get("enabled", False))
+
     def labels(self) -> dict:
         """The label arrays of all images, concatenated in index order (images are not read)."""
-        parts = [self.shard(k, LABEL_KEYS) for k in range(len(self.shards))]
-        return {key: np.concatenate([p[key] for p in parts]) for key in LABEL_KEYS}
+        keys = LABEL_KEYS + (FOVEA_KEYS if self.is_fovea else ())
+        parts = [self.shard(k, keys) for k in range(len(self.shards))]
+        return {key: np.concatenate([p[key] for p in parts]) for key in keys}
 
 
 @lru_cache(maxsize=4)

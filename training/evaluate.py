@@ -85,28 +85,34 @@ def run_set(runtime, fitters, renderer, indices, qs=None, batch: int = 16, progr
     dof = fitters["paper"].model.dof
     out = {"q_true": np.zeros((n, dof)), "visibility": np.zeros((n, 7)),
            "q": {m: np.zeros((n, dof)) for m in fitters}, "confidence": {m: np.zeros((n, dof)) for m in fitters},
-           "t": {"render": [], "preprocess": [], "onnx": [], **{f"fit_{m}": [] for m in fitters}}}
+           "t": {"render": [], "preprocess": [], "onnx": [], "fovea": [], **{f"fit_{m}": [] for m in fitters}}}
     q_prev = {m: None for m in fitters}
     bar = tqdm(total=n, desc="evaluating", disable=not progress, mininterval=5)
     for b0 in range(0, n, batch):
         ids = range(b0, min(n, b0 + batch))
-        xs = []
+        xs, ims = [], []
         for i in ids:
             t = time.perf_counter()
             s = renderer.make(int(indices[i]), q=None if qs is None else qs[i])
             out["t"]["render"].append(time.perf_counter() - t)
             out["q_true"][i], out["visibility"][i] = s["q"], s["visibility"]
+            ims.append(s["image"])
             t = time.perf_counter()
             xs.append(runtime.preprocess(s["image"]))
             out["t"]["preprocess"].append(time.perf_counter() - t)
         t = time.perf_counter()
         clouds = runtime.run(np.concatenate(xs))
         out["t"]["onnx"].append((time.perf_counter() - t) / len(xs))
+        any_fitter = next(iter(fitters.values()))
+        P = np.stack([any_fitter.average_views(c) for c in clouds])
+        if runtime.fovea is not None:
+            t = time.perf_counter()
+            P = runtime.fovea.refine(ims, P)[0]
+            out["t"]["fovea"].append((time.perf_counter() - t) / len(xs))
         for k, i in enumerate(ids):
             for m, f in fitters.items():
                 t = time.perf_counter()
-                P = f.average_views(clouds[k])
-                r = f.fit(P, q_ref=None)
+                r = f.fit(P[k], q_ref=None)
                 out["t"][f"fit_{m}"].append(time.perf_counter() - t)
                 out["q"][m][i], out["confidence"][m][i] = r.q, r.confidence
                 q_prev[m] = r.q

@@ -36,3 +36,27 @@ def export_onnx(net, metadata: ModelMetadata, out_dir, opset: int = 17) -> Path:
     metadata.onnx_file = path.name
     metadata.save(path.with_suffix(".json"))
     return path
+
+
+def export_fovea(net, metadata: ModelMetadata, spec, keypoint_index, out_dir, opset: int = 17) -> Path:
+    """Write the fovea's network as ``<name>_fovea.onnx`` beside the main model and add it to ``<name>.json``.
+
+    ``keypoint_index``: the keypoints (indices into ``metadata.keypoints``) the network outputs, in order.
+    """
+    from armpose_ros.metadata import FoveaModel
+
+    out_dir = Path(out_dir)
+    idx = tuple(int(i) for i in keypoint_index)
+    if tuple(net.output_shape) != (len(idx), 3):
+        raise ValueError(f"fovea network output {tuple(net.output_shape)} does not match its {len(idx)} keypoints")
+    fovea = FoveaModel(f"{metadata.name}_fovea.onnx", spec, idx)
+    metadata.fovea = fovea
+    metadata.__post_init__()  # the keypoints must exist and lie on the fovea's links
+    net = net.eval().float().to(memory_format=torch.contiguous_format)
+    x = torch.zeros(1, 3, spec.size, spec.size)
+    path = out_dir / fovea.file
+    torch.onnx.export(net, (x,), str(path), input_names=[fovea.input_name], output_names=[fovea.output_name],
+                      dynamic_axes={fovea.input_name: {0: "batch"}, fovea.output_name: {0: "batch"}},
+                      opset_version=opset, dynamo=False)
+    metadata.save(out_dir / f"{metadata.name}.json")
+    return path

@@ -145,12 +145,10 @@ class LiftGeometry:
         return LiftGeometry(np.eye(3), np.eye(4), np.tile(np.eye(4), (n_views, 1, 1)), np.full(n_points, 2.5))
 
 
-class _PyramidLifter(nn.Module):
-    """What the heatmap and coord heads share: encoder + feature pyramid, and the fixed camera -> viewpoint lifting."""
+class _Pyramid(nn.Module):
+    """Encoder + feature pyramid back to 1/heatmap_stride of the input: what every pixel head starts from."""
 
-    depth_scale = 0.5  # metres per unit of the depth output
-
-    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
+    def __init__(self, cfg: NetConfig):
         super().__init__()
         self.cfg = cfg
         if cfg.input_size % 2 ** len(cfg.widths):
@@ -165,6 +163,27 @@ class _PyramidLifter(nn.Module):
         self.lateral = nn.ModuleList(
             nn.Sequential(nn.Conv2d(w, D, 1, bias=False), nn.BatchNorm2d(D)) for w in widths[self.first:])
         self.smooth = nn.ModuleList(ResBlock(D, D, 1) for _ in widths[self.first:-1])
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        f, feats = self.stem(x), []
+        for st in self.stages:
+            f = st(f)
+            feats.append(f)
+        feats = feats[self.first:]
+        p = self.lateral[-1](feats[-1])
+        for i in range(len(feats) - 2, -1, -1):
+            p = F.interpolate(p, scale_factor=2.0, mode="nearest") + self.lateral[i](feats[i])
+            p = self.smooth[i](p)
+        return p
+
+
+class _PyramidLifter(_Pyramid):
+    """What the heatmap and coord heads share: the pyramid, and the fixed camera -> viewpoint lifting."""
+
+    depth_scale = 0.5  # metres per unit of the depth output
+
+    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
+        super().__init__(cfg)
         n, m = cfg.n_views, cfg.n_points
         g = geometry
         K = torch.as_tensor(np.asarray(g.K), dtype=torch.float32)
@@ -180,18 +199,6 @@ class _PyramidLifter(nn.Module):
     @property
     def output_shape(self) -> tuple[int, int, int]:
         return (self.cfg.n_views, self.cfg.n_points, 3)
-
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        f, feats = self.stem(x), []
-        for st in self.stages:
-            f = st(f)
-            feats.append(f)
-        feats = feats[self.first:]
-        p = self.lateral[-1](feats[-1])
-        for i in range(len(feats) - 2, -1, -1):
-            p = F.interpolate(p, scale_factor=2.0, mode="nearest") + self.lateral[i](feats[i])
-            p = self.smooth[i](p)
-        return p
 
     def _to_views(self, uv: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Input pixels (B, n, m, 2) and camera depths (B, n, m), float32 -> points (B, n, m, 3) in each view frame."""
@@ -269,30 +276,53 @@ def _splat_1d(x: torch.Tensor, n_bins: int, per_px: float) -> torch.Tensor:
     return t
 
 
-class CoordPerspectiveGenerator(_PyramidLifter):
-    """Encoder + feature pyramid -> per-keypoint column/row distributions and per-view depths -> clouds (metres)."""
+def _build_coord_head(net: nn.Module, cfg: NetConfig, n_depths: int) -> None:
+    """The coordinate-classification head on ``net``: per keypoint a small map, a shared MLP, column / row
+    logits (``coord_bins_per_px`` bins per input pixel) and ``n_depths`` depth outputs."""
+    m, D, c = cfg.n_points, cfg.decoder_channels, 2
+    H = cfg.input_size // cfg.heatmap_stride
+    net.n_bins = cfg.input_size * cfg.coord_bins_per_px
+    net.keypoint_maps = nn.Conv2d(D, m * c, 1)
+    net.mlp = nn.Sequential(nn.Linear(c * H * H, cfg.coord_hidden), nn.LayerNorm(cfg.coord_hidden), nn.GELU())
+    net.out_x = nn.Linear(cfg.coord_hidden, net.n_bins)
+    net.out_y = nn.Linear(cfg.coord_hidden, net.n_bins)
+    net.out_z = nn.Linear(cfg.coord_hidden, n_depths)
+    for lin in (net.out_x, net.out_y, net.out_z):
+        nn.init.normal_(lin.weight, std=1e-3)
+        nn.init.zeros_(lin.bias)
+    k = cfg.coord_bins_per_px
+    net.register_buffer("bin_px", (torch.arange(net.n_bins, dtype=torch.float32) + 0.5) / k - 0.5)
 
-    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
-        super().__init__(cfg, geometry)
-        n, m, D, c = cfg.n_views, cfg.n_points, cfg.decoder_channels, 2
-        H = cfg.input_size // cfg.heatmap_stride
-        self.n_bins = cfg.input_size * cfg.coord_bins_per_px
-        self.keypoint_maps = nn.Conv2d(D, m * c, 1)
-        self.mlp = nn.Sequential(nn.Linear(c * H * H, cfg.coord_hidden), nn.LayerNorm(cfg.coord_hidden), nn.GELU())
-        self.out_x = nn.Linear(cfg.coord_hidden, self.n_bins)
-        self.out_y = nn.Linear(cfg.coord_hidden, self.n_bins)
-        self.out_z = nn.Linear(cfg.coord_hidden, n)
-        for lin in (self.out_x, self.out_y, self.out_z):
-            nn.init.normal_(lin.weight, std=1e-3)
-            nn.init.zeros_(lin.bias)
-        k = cfg.coord_bins_per_px
-        self.register_buffer("bin_px", (torch.arange(self.n_bins, dtype=torch.float32) + 0.5) / k - 0.5)
+
+class _CoordHeadMixin:
+    """Forward pieces of the coordinate-classification head (built by :func:`_build_coord_head`)."""
 
     def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         f = self.keypoint_maps(self.features(x))  # (B, m*c, H, W)
         B = f.shape[0]
         h = self.mlp(f.reshape(B, self.cfg.n_points, -1))  # (B, m, hidden)
         return self.out_x(h), self.out_y(h), self.out_z(h)
+
+    def _pixels(self, lx: torch.Tensor, ly: torch.Tensor) -> torch.Tensor:
+        """1-D soft-argmaxes -> (B, m, 2) input pixels, float32."""
+        u = torch.softmax(lx.float(), -1) @ self.bin_px
+        v = torch.softmax(ly.float(), -1) @ self.bin_px
+        return torch.stack((u, v), -1)
+
+    def heatmap_loss(self, logits: tuple[torch.Tensor, torch.Tensor], uv: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the column and row distributions against the true pixels (B, m, 2)."""
+        k, nb = self.cfg.coord_bins_per_px, self.n_bins
+        lx, ly = logits
+        return -(_splat_1d(uv[..., 0], nb, k) * torch.log_softmax(lx, -1)).sum(-1).mean() \
+            - (_splat_1d(uv[..., 1], nb, k) * torch.log_softmax(ly, -1)).sum(-1).mean()
+
+
+class CoordPerspectiveGenerator(_CoordHeadMixin, _PyramidLifter):
+    """Encoder + feature pyramid -> per-keypoint column/row distributions and per-view depths -> clouds (metres)."""
+
+    def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
+        super().__init__(cfg, geometry)
+        _build_coord_head(self, cfg, cfg.n_views)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._lift_coord(*self._heads(x))
@@ -303,18 +333,39 @@ class CoordPerspectiveGenerator(_PyramidLifter):
 
     def _lift_coord(self, lx: torch.Tensor, ly: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
         with torch.autocast("cpu", enabled=False):  # the geometry needs float32
-            u = torch.softmax(lx.float(), -1) @ self.bin_px  # (B, m)
-            v = torch.softmax(ly.float(), -1) @ self.bin_px
             z = self.z_mean + self.depth_scale * dz.float().transpose(1, 2)  # (B, n, m)
-            uv = torch.stack((u, v), -1)[:, None].expand(-1, z.shape[1], -1, -1)  # one pixel for every view
+            uv = self._pixels(lx, ly)[:, None].expand(-1, z.shape[1], -1, -1)  # one pixel for every view
             return self._to_views(uv, z)
 
-    def heatmap_loss(self, logits: tuple[torch.Tensor, torch.Tensor], uv: torch.Tensor) -> torch.Tensor:
-        """Cross-entropy of the column and row distributions against the true pixels (B, m, 2)."""
-        k, nb = self.cfg.coord_bins_per_px, self.n_bins
-        lx, ly = logits
-        return -(_splat_1d(uv[..., 0], nb, k) * torch.log_softmax(lx, -1)).sum(-1).mean() \
-            - (_splat_1d(uv[..., 1], nb, k) * torch.log_softmax(ly, -1)).sum(-1).mean()
+
+class FoveaNet(_CoordHeadMixin, _Pyramid):
+    """The wrist fovea's network (:mod:`armpose_ros.fovea`): fovea image -> per wrist keypoint its fovea
+    pixel (u, v) and depth offset dz from the anchor (m), (B, m, 3).
+
+    The coord head of the perspective generator on the fovea; no lifting inside the graph, because
+    the fovea's rotation and scale change with every image (the runtime lifts, in numpy).
+    """
+
+    depth_scale = 0.1  # metres per unit of the depth output: the wrist spans +-0.2 m about its anchor
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__(cfg)
+        _build_coord_head(self, cfg, 1)
+
+    @property
+    def output_shape(self) -> tuple[int, int]:
+        return (self.cfg.n_points, 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._uvdz(*self._heads(x))
+
+    def forward_with_logits(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        lx, ly, dz = self._heads(x)
+        return self._uvdz(lx, ly, dz), (lx.float(), ly.float())
+
+    def _uvdz(self, lx, ly, dz) -> torch.Tensor:
+        with torch.autocast("cpu", enabled=False):
+            return torch.cat((self._pixels(lx, ly), self.depth_scale * dz.float()), -1)
 
 
 HEADS = ("coord", "heatmap", "regression")

@@ -153,6 +153,19 @@ class BlurConfig:
 
 
 @dataclass
+class FoveaConfig:
+    """The wrist fovea's data (:mod:`armpose_ros.fovea`): render it instead of the workspace crop."""
+    enabled: bool = False
+    size: int = 96  # fovea pixels per side; render.width and render.height must equal it
+    half_width_m: float = 0.32  # metres the fovea spans either side of its anchor
+    links: list = field(default_factory=lambda: ["link_5", "link_6"])  # the links the fovea refines
+    anchor_noise_m: list = field(default_factory=lambda: [0.03, 0.03, 0.06])  # std of the anchor's error (x, y,
+    # depth in the camera frame): the first stage's error on the wrist centroid, which the run-time anchor has
+    outlier_prob: float = 0.2  # fraction of anchors with the larger error below (the first stage's tail)
+    outlier_noise_m: list = field(default_factory=lambda: [0.08, 0.08, 0.15])
+
+
+@dataclass
 class DatagenConfig:
     render: RenderConfig = field(default_factory=RenderConfig)
     poses: PosesConfig = field(default_factory=PosesConfig)
@@ -165,6 +178,7 @@ class DatagenConfig:
     lights: LightConfig = field(default_factory=LightConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     blur: BlurConfig = field(default_factory=BlurConfig)
+    fovea: FoveaConfig = field(default_factory=FoveaConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -284,6 +298,23 @@ def validate_config(cfg: DatagenConfig) -> DatagenConfig:
     _num(r.visibility_samples, "render.visibility_samples", positive=True, integer=True)
     _num(r.max_distractors, "render.max_distractors", nonneg=True, integer=True)
     _num(r.supersample, "render.supersample", positive=True, integer=True)
+
+    fv = cfg.fovea
+    _bool(fv.enabled, "fovea.enabled")
+    _num(fv.size, "fovea.size", positive=True, integer=True)
+    _num(fv.half_width_m, "fovea.half_width_m", positive=True)
+    _prob(fv.outlier_prob, "fovea.outlier_prob")
+    for key in ("anchor_noise_m", "outlier_noise_m"):
+        v = getattr(fv, key)
+        if not isinstance(v, (list, tuple)) or len(v) != 3:
+            raise ConfigError(f"fovea.{key}: expected [x, y, depth] in metres, got {v!r}")
+        for k, x in enumerate(v):
+            _num(x, f"fovea.{key}[{k}]", nonneg=True)
+    if not isinstance(fv.links, (list, tuple)) or not fv.links:
+        raise ConfigError(f"fovea.links: expected a list of link names, got {fv.links!r}")
+    if fv.enabled and (r.width != fv.size or r.height != fv.size):
+        raise ConfigError(f"fovea: render.width and render.height must equal fovea.size ({fv.size}) when the "
+                          f"fovea is rendered, got {r.width}x{r.height}")
 
     p = cfg.poses
     _bool(p.check_self_collision, "poses.check_self_collision")

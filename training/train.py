@@ -265,7 +265,7 @@ def evaluate(net, images: torch.Tensor, targets: torch.Tensor, batch: int = 256)
     return err / n
 
 
-def plot_curves(csv_path: Path, png: Path) -> None:
+def plot_curves(csv_path: Path, png: Path, train_label: str = "train loss (smooth L1, mm)") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -276,7 +276,7 @@ def plot_curves(csv_path: Path, png: Path) -> None:
         return
     ep = [int(r["epoch"]) for r in rows]
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(ep, [float(r["train_loss_mm"]) for r in rows], label="train loss (smooth L1, mm)")
+    ax.plot(ep, [float(r["train_loss_mm"]) for r in rows], label=train_label)
     ax.plot(ep, [float(r["val_error_mm"]) for r in rows], label="validation mean point error (mm)")
     ax.set_xlabel("epoch")
     ax.set_yscale("log")

@@ -40,7 +40,7 @@ NODE_NAME = "armpose_estimator"
 DEFAULT_MODEL = ("models", "kr6r900sixx.onnx")
 DEFAULT_CAMERA = ("config", "camera.yaml")
 JOINTS = ["joint_a1", "joint_a2", "joint_a3", "joint_a4", "joint_a5", "joint_a6"]
-STAGES = ("decode", "preprocess", "onnx", "fit", "publish")
+STAGES = ("decode", "preprocess", "onnx", "fovea", "fit", "publish")
 LEVEL_BYTES = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN,
                Level.ERROR: DiagnosticStatus.ERROR, Level.STALE: DiagnosticStatus.STALE}
 

@@ -1,0 +1,109 @@
+"""The fovea's second stage end to end on a tiny rendered fovea dataset: targets, training, export, runtime."""
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from armpose_ros.camera import CameraModel
+from armpose_ros.fovea import FoveaView
+from armpose_ros.paths import data_file
+
+
+@pytest.fixture(scope="module")
+def fovea_data(tmp_path_factory):
+    from training.datagen import generate
+
+    out = tmp_path_factory.mktemp("tiny_fovea")
+    generate(out, 64, seed=4, workers=1, progress=False,
+             overrides={"render": {"width": 64, "height": 64}, "fovea": {"enabled": True, "size": 64}})
+    return out
+
+
+def test_fovea_targets_are_the_keypoints_in_the_fovea(fovea_data):
+    from training.dataset import SyntheticDataset
+    from training.train_fovea import fovea_points, fovea_targets, prepare_data
+
+    images, tgt, R, z0, spec, sel = prepare_data(fovea_data)
+    ds = SyntheticDataset(fovea_data)
+    assert ds.is_fovea and images.shape == (64, 64, 64, 3) and tgt.shape == (64, len(sel), 3)
+    info = ds.manifest
+    _spec, model, sel2, P0, lab = fovea_points(info, None)
+    assert np.array_equal(sel, sel2) and set(model.links[i] for i in lab) == {"link_5", "link_6"}
+    cam = CameraModel.from_dict(info["camera"])
+    q = ds.labels()["q"]
+    for i in range(3):  # through FoveaView: the same pixels and depth offsets
+        K = np.array([[spec.size / 2 * z0[i] / spec.half_width_m, 0, (spec.size - 1) / 2],
+                      [0, spec.size / 2 * z0[i] / spec.half_width_m, (spec.size - 1) / 2], [0, 0, 1]])
+        v = FoveaView(R[i].astype(float), float(z0[i]), K)
+        uv, dz = v.project(cam.to_camera(model.pose_points(q[i], P0, lab)))
+        assert np.allclose(tgt[i, :, :2], uv, atol=1e-3) and np.allclose(tgt[i, :, 2], dz, atol=1e-5)
+    # the wrist is in the fovea: most keypoints inside it, near its centre on average
+    inside = ((tgt[..., :2] > 0) & (tgt[..., :2] < spec.size - 1)).all(-1)
+    assert inside.mean() > 0.9
+    assert np.abs(np.median(tgt[..., :2], axis=(0, 1)) - (spec.size - 1) / 2).max() < spec.size / 6
+    assert fovea_targets(model, P0, lab, q[:2], R[:2], z0[:2], cam, spec).shape == (2, len(sel), 3)
+
+
+def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_path):
+    from armpose_ros.inference import PerspectiveGeneratorRuntime
+    from armpose_ros.metadata import InputSpec, ModelMetadata
+    from armpose_ros.preprocess import crop_camera, workspace_crop
+    from armpose_ros.viewpoints import default_viewpoints, stack_T_V
+    from training.export import build_metadata, export_fovea, export_onnx
+    from training.network import LiftGeometry, NetConfig, build_network
+    from training.robot_mesh import kr6
+    from training.train import TrainConfig
+    from training.train_fovea import prepare_data, train
+
+    images, tgt, R, z0, spec, sel = prepare_data(fovea_data)
+    net_cfg = NetConfig(input_size=64, n_views=1, n_points=len(sel), widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1),
+                        decoder_channels=16)
+    cfg = TrainConfig(epochs=3, batch=16, lr=3e-3, val_fraction=0.25)
+    net = train(images, tgt, R, z0, spec, net_cfg, cfg, tmp_path, log=lambda *a: None)
+    rows = list(csv.DictReader((tmp_path / "log.csv").open()))
+    assert len(rows) == 3 and float(rows[-1]["train_loss"]) < float(rows[0]["train_loss"])
+    assert (tmp_path / "best.pt").is_file() and (tmp_path / "curves.png").stat().st_size > 1000
+
+    # a stage-1 model (random weights) with the default keypoints, then the fovea beside it
+    desc, tool, cloud = kr6("gripper")
+    kp = json.loads(data_file("models", "keypoints_gripper.json").read_text())
+    idx = np.asarray(kp["source_index"])
+    cam = CameraModel.from_dict(json.loads((fovea_data / "manifest.json").read_text())["camera"])
+    cam_in = crop_camera(cam, workspace_crop(cam), (64, 64))
+    geo = LiftGeometry(cam_in.K, cam_in.T_base_camera, stack_T_V(default_viewpoints(4)), np.full(len(idx), 2.4))
+    main = build_network(NetConfig(input_size=64, n_points=len(idx), widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1),
+                                   decoder_channels=8), geo)
+    md = build_metadata("tiny", desc, tool, default_viewpoints(4), cam, InputSpec(64, 64, workspace_crop(cam)),
+                        cloud.P_initial[idx], cloud.labels[idx], idx)
+    out = tmp_path / "model"
+    path = export_onnx(main, md, out)
+    for p in net.parameters():  # non-uniform soft-argmaxes, so the comparison means something
+        torch.nn.init.normal_(p, std=0.3)
+    net.eval()
+    export_fovea(net, md, spec, sel, out)
+    rt = PerspectiveGeneratorRuntime(path, threads=1)
+    assert rt.fovea is not None and rt.metadata.fovea.keypoint_index == tuple(sel.tolist())
+    x = np.random.default_rng(0).normal(size=(4, 3, 64, 64)).astype(np.float32)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(x)).numpy()
+    got = rt.fovea.session.run(None, {rt.fovea.input_name: x})[0]
+    assert np.abs(got[..., :2] - ref[..., :2]).max() < 1e-3 and np.abs(got[..., 2] - ref[..., 2]).max() < 1e-4
+
+    # the runtime replaces exactly the fovea's keypoints, with points near the anchor
+    img = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    P0 = desc.model.pose_points(np.zeros(6), cloud.P_initial[idx], cloud.labels[idx])
+    P1, views = rt.fovea.refine([img], P0[None])
+    other = np.setdiff1d(np.arange(len(idx)), sel)
+    assert np.array_equal(P1[0, other], P0[other]) and not np.allclose(P1[0, sel], P0[sel])
+    anchor = cam.T_base_camera[:3, :3] @ (views[0].R[:, 2] * views[0].z0) + cam.T_base_camera[:3, 3]
+    assert np.allclose(anchor, P0[sel].mean(0), atol=1e-9)
+    assert np.linalg.norm(P1[0, sel] - anchor, axis=1).max() < 3 * spec.half_width_m
+    # metadata round trip, and a fovea for the wrong keypoints is refused
+    md2 = ModelMetadata.load(path.with_suffix(".json"))
+    assert md2.fovea == rt.metadata.fovea
+    d = json.loads(path.with_suffix(".json").read_text())
+    d["fovea"]["keypoint_index"] = [int(other[0])] + d["fovea"]["keypoint_index"][1:]
+    with pytest.raises(ValueError, match="fovea keypoints lie on links"):
+        ModelMetadata.from_dict(d)

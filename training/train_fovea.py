@@ -1,0 +1,250 @@
+"""Train the wrist fovea's network (:class:`training.network.FoveaNet`) on a fovea dataset, on the CPU.
+
+The data comes from ``training.datagen`` with ``fovea.enabled`` (each image is the fovea of a
+rendered scene, looking at the wrist from an anchor with the first stage's error, see
+:mod:`armpose_ros.fovea`).  Targets, per keypoint of the fovea's links: its pixel in the fovea
+(cross-entropy on the column and row distributions, like the coord head) and its depth offset
+from the anchor (smooth L1), all through the *calibrated* camera, which is what the run time
+lifts with.  Validation reports the 3-D error of the lifted points (mm) and the pixel error.
+
+    python -m training.train_fovea --data data/fovea --out runs/fovea --time-budget-min 30
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from armpose_ros.camera import CameraModel
+from armpose_ros.fovea import FoveaSpec
+
+from .network import FoveaNet, NetConfig, count_parameters
+from .train import (
+    Schedule,
+    TrainConfig,
+    augment,
+    load_training_arrays,
+    normalize,
+    reexec_with_malloc_env,
+    setup_targets,
+    to_input,
+)
+
+DEPTH_WEIGHT = 0.5  # loss units per cm of depth-offset error, beside the pixel cross-entropies (nats)
+
+
+def fovea_points(info: dict, keypoints_path: Path | None):
+    """The keypoints the fovea refines: (indices into the keypoint list, their home points, labels), and the spec."""
+    _cfg, model, _T_V, P_initial, labels = setup_targets({"image_size": info["image"]["width"], **info},
+                                                         keypoints_path)
+    fv = info["config"]["fovea"]
+    spec = FoveaSpec(int(fv["size"]), float(fv["half_width_m"]), tuple(fv["links"]))
+    sel = np.flatnonzero(np.isin(labels, [model.link_index[n] for n in spec.links]))
+    return spec, model, sel, P_initial[sel], labels[sel]
+
+
+def fovea_targets(model, P_initial, labels, q, R, z0, camera: CameraModel, spec: FoveaSpec, chunk: int = 4096):
+    """(N, m, 3) float32: fovea pixel (u, v) and depth offset dz (m) of each keypoint, through the calibrated camera."""
+    out = np.empty((len(q), len(P_initial), 3), np.float32)
+    T = camera.T_camera_base
+    c = (spec.size - 1) / 2
+    for i in range(0, len(q), chunk):
+        P = model.pose_points(q[i:i + chunk], P_initial, labels)  # (b, m, 3) base
+        X = P @ T[:3, :3].T + T[:3, 3]
+        Xf = np.einsum("bji,bmj->bmi", R[i:i + chunk].astype(np.float64), X)  # R^T X
+        f = spec.size / 2 * z0[i:i + chunk, None].astype(np.float64) / spec.half_width_m
+        out[i:i + chunk, :, 0] = f * Xf[..., 0] / Xf[..., 2] + c
+        out[i:i + chunk, :, 1] = f * Xf[..., 1] / Xf[..., 2] + c
+        out[i:i + chunk, :, 2] = Xf[..., 2] - z0[i:i + chunk, None]
+    return out
+
+
+def lift_torch(uvdz: torch.Tensor, R: torch.Tensor, z0: torch.Tensor, spec: FoveaSpec) -> torch.Tensor:
+    """(B, m, 3) fovea pixels + dz -> camera-frame points (B, m, 3): :meth:`FoveaView.lift`, batched."""
+    c = (spec.size - 1) / 2
+    f = spec.size / 2 * z0[:, None] / spec.half_width_m
+    z = z0[:, None] + uvdz[..., 2]
+    Xf = torch.stack(((uvdz[..., 0] - c) / f * z, (uvdz[..., 1] - c) / f * z, z), -1)
+    return Xf @ R.transpose(1, 2)
+
+
+@torch.no_grad()
+def validate(net, imgs, tgt, R, z0, spec, batch: int = 256) -> dict:
+    net.eval()
+    e3, epx, edz, n = 0.0, 0.0, 0.0, 0
+    for i in range(0, len(imgs), batch):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            p = net(normalize(to_input(imgs[i:i + batch]))).float()
+        t = tgt[i:i + batch]
+        Xp = lift_torch(p, R[i:i + batch], z0[i:i + batch], spec)
+        Xt = lift_torch(t, R[i:i + batch], z0[i:i + batch], spec)
+        e3 += (Xp - Xt).norm(dim=-1).mean(1).sum().item()
+        epx += (p[..., :2] - t[..., :2]).norm(dim=-1).mean(1).sum().item()
+        edz += (p[..., 2] - t[..., 2]).abs().mean(1).sum().item()
+        n += len(p)
+    return {"val_error_mm": e3 / n * 1000, "val_pixel_px": epx / n, "val_depth_mm": edz / n * 1000}
+
+
+def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
+          resume: bool = False, log=print):
+    from tqdm import tqdm
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    N = len(images)
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(N)
+    n_val = max(1, int(N * cfg.val_fraction))
+    val_idx, train_idx = np.sort(perm[:n_val]), perm[n_val:]
+    imgs, tgt = torch.from_numpy(images), torch.from_numpy(targets)
+    Rt, zt = torch.from_numpy(R.astype(np.float32)), torch.from_numpy(z0.astype(np.float32))
+    net = FoveaNet(net_cfg).to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = len(train_idx) // cfg.batch
+    total = steps_per_epoch * cfg.epochs
+    budget_s = cfg.time_budget_min * 60.0
+    sched = Schedule(cfg.lr)
+    start_epoch, best, elapsed_before = 0, math.inf, 0.0
+    ckpt = out_dir / "last.pt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, weights_only=False)
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        start_epoch, best, elapsed_before = state["epoch"] + 1, state["best"], state.get("elapsed_s", 0.0)
+        log(f"resumed from {ckpt} at epoch {start_epoch}")
+    log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val fovea images; "
+        f"{net_cfg.n_points} keypoints; {steps_per_epoch} steps per epoch")
+    csv_path = out_dir / "log.csv"
+    new_csv = not (resume and csv_path.is_file())
+    g = torch.Generator().manual_seed(cfg.seed + start_epoch)
+    t_start = time.time() - elapsed_before
+    step_count = start_epoch * steps_per_epoch
+    done = False
+    for epoch in range(start_epoch, cfg.epochs if not budget_s else 10_000):
+        net.train()
+        order = torch.from_numpy(rng.permutation(train_idx))
+        t0, running = time.time(), 0.0
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}", leave=False, mininterval=5)
+        for step in bar:
+            b = order[step * cfg.batch:(step + 1) * cfg.batch]
+            x = to_input(imgs[b])
+            if cfg.augment:
+                x = augment(x, g)
+            y = tgt[b]
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                pred, logits = net.forward_with_logits(normalize(x))
+            ce = net.heatmap_loss(logits, y[..., :2])
+            ld = F.smooth_l1_loss(pred[..., 2] * 100, y[..., 2] * 100, beta=0.5)  # cm
+            loss = ce + DEPTH_WEIGHT * ld
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            frac = (time.time() - t_start) / budget_s if budget_s else step_count / total
+            sched.apply(opt, frac)
+            opt.step()
+            step_count += 1
+            running += loss.item()
+            if frac >= 1.0:
+                done = True
+                break
+            if step % 20 == 0:
+                bar.set_postfix(loss=f"{running / (step + 1):.3f}")
+        dt = time.time() - t0
+        n_steps = step + 1
+        val = validate(net, imgs[val_idx], tgt[val_idx], Rt[val_idx], zt[val_idx], spec)
+        row = {"epoch": epoch + 1, "train_loss": running / n_steps, **val, "lr": opt.param_groups[0]["lr"],
+               "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt, "elapsed_min": (time.time() - t_start) / 60}
+        with csv_path.open("a" if not new_csv or epoch > start_epoch else "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new_csv and epoch == start_epoch:
+                w.writeheader()
+            w.writerow(row)
+        log(f"epoch {epoch + 1}: loss {row['train_loss']:.3f}, val {val['val_error_mm']:.1f} mm "
+            f"({val['val_pixel_px']:.2f} px, depth {val['val_depth_mm']:.1f} mm), {row['img_per_s']:.0f} img/s")
+        if val["val_error_mm"] < best:
+            best = val["val_error_mm"]
+            torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict(), "fovea": spec.to_dict()},
+                       out_dir / "best.pt")
+        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "best": best,
+                    "elapsed_s": time.time() - t_start, "cfg": net_cfg.to_dict(), "fovea": spec.to_dict()}, ckpt)
+        plot_fovea_curves(csv_path, out_dir / "curves.png")
+        if done:
+            log(f"schedule finished after epoch {epoch + 1} ({(time.time() - t_start) / 60:.1f} min)")
+            break
+    state = torch.load(out_dir / "best.pt", weights_only=False)
+    net.load_state_dict(state["net"])
+    return net.eval()
+
+
+def plot_fovea_curves(csv_path: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(csv_path.open()))
+    if not rows:
+        return
+    ep = [int(r["epoch"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(ep, [float(r["train_loss"]) for r in rows], label="train loss (CE + depth)")
+    ax.plot(ep, [float(r["val_error_mm"]) for r in rows], label="validation 3-D error (mm)")
+    ax.plot(ep, [float(r["val_pixel_px"]) for r in rows], label="validation pixel error (fovea px)")
+    ax.set_xlabel("epoch")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def prepare_data(data: Path, keypoints: Path | None = None):
+    """Images, targets and the fovea geometry of a fovea dataset, in memory."""
+    from .dataset import SyntheticDataset
+
+    images, q, info = load_training_arrays(data)
+    if not info.get("config", {}).get("fovea", {}).get("enabled"):
+        raise ValueError(f"{data} is not a fovea dataset (datagen with --set fovea.enabled=true)")
+    spec, model, sel, P_initial, labels = fovea_points(info, keypoints)
+    lab = SyntheticDataset(data).labels()
+    camera = CameraModel.from_dict(info["camera"], source=f"{data} manifest camera")
+    tgt = fovea_targets(model, P_initial, labels, q, lab["fovea_R"], lab["fovea_z0"], camera, spec)
+    return images, tgt, lab["fovea_R"], lab["fovea_z0"], spec, sel
+
+
+def main(argv=None):
+    reexec_with_malloc_env("training.train_fovea", argv)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, type=Path, help="fovea dataset folder written by training.datagen")
+    p.add_argument("--out", required=True, type=Path, help="run folder: checkpoints, log.csv, curves.png")
+    p.add_argument("--keypoints", type=Path, help="keypoint selection JSON (default: models/keypoints_<tool>.json)")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--time-budget-min", type=float, default=0.0)
+    p.add_argument("--resume", action="store_true")
+    a = p.parse_args(argv)
+    t = time.time()
+    images, tgt, R, z0, spec, sel = prepare_data(a.data, a.keypoints)
+    net_cfg = NetConfig(input_size=spec.size, n_views=1, n_points=len(sel))
+    cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
+                      time_budget_min=a.time_budget_min)
+    train(images, tgt, R, z0, spec, net_cfg, cfg, a.out, resume=a.resume)
+    (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
+                                                       "net": net_cfg.to_dict(), "fovea": spec.to_dict(),
+                                                       "keypoint_index": sel.tolist(), "data": str(a.data)},
+                                                      indent=1))
+
+
+if __name__ == "__main__":
+    main()
