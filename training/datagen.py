@@ -262,7 +262,8 @@ class SampleGenerator:
         T = self.checker.link_frames(q)
         view = None
         if self.fovea is not None:
-            # the anchor's error from a stream of its own: the scene stays the one the same index shows without the fovea
+            # the anchor's error from a stream of its own: the scene stays the one the same index shows without
+            # the fovea
             view, cam_hi = self._fovea_view(q, full, np.random.default_rng([self.seed, int(index), 1]))
         else:
             cam_hi = self.stored_camera(full, self.ss)
