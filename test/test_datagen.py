@@ -171,6 +171,28 @@ def test_resume_extends_a_dataset_keeping_its_shards(dataset, tmp_path):
         generate(grown, 8, seed=4, overrides=SMALL, progress=False, resume=True)
 
 
+def test_a_dataset_written_before_a_config_section_existed_is_still_recognized(dataset, tmp_path):
+    """A manifest without the ``fovea`` section (older code) is the same config with the section's defaults."""
+    import shutil
+
+    from training.datagen import generate
+
+    src, _ = dataset
+    old = tmp_path / "old"
+    shutil.copytree(src, old)
+    m = json.loads((old / "manifest.json").read_text())
+    del m["config"]["fovea"]
+    (old / "manifest.json").write_text(json.dumps(m))
+    stamps = {p.name: p.stat().st_mtime_ns for p in old.glob("shard_*.npz")}
+    again = generate(old, m["count"], seed=m["seed"], workers=1, overrides=SMALL, progress=False, resume=True)
+    assert again["count"] == m["count"] and {p.name: p.stat().st_mtime_ns for p in old.glob("shard_*.npz")} == stamps
+    # but a section that changes the images does not match
+    m["config"]["fovea"] = {"enabled": True}
+    (old / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(FileExistsError):
+        generate(old, m["count"], seed=m["seed"], workers=1, overrides=SMALL, progress=False, resume=True)
+
+
 def test_contact_sheet_from_dataset(dataset, tmp_path):
     from training.contact_sheet import main
 

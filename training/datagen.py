@@ -56,6 +56,7 @@ from armpose_ros.paths import SOURCE_ROOT, data_file  # noqa: E402
 from .randomization import (  # noqa: E402
     ConfigError,
     DatagenConfig,
+    config_from_dict,
     degrade_image,
     jitter_camera,
     load_config,
@@ -409,6 +410,15 @@ def _versions() -> dict:
     return {"python": sys.version.split()[0], "numpy": np.__version__, "mujoco": mujoco.__version__}
 
 
+def _normalized_config(d):
+    """A recorded config with the sections added since it was written at their defaults (which render what the
+    older code did: e.g. ``fovea.enabled: false``), so an older dataset of the same config is recognized."""
+    try:
+        return config_from_dict(d).to_dict()
+    except (ConfigError, TypeError):
+        return d
+
+
 def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, overrides: dict | None = None,
              progress: bool = True, resume: bool = False, overwrite: bool = False,
              camera: CameraModel | None = None) -> dict:
@@ -438,6 +448,7 @@ def generate(out, count: int, seed: int = 0, workers: int = 1, config=None, over
     old_generation: dict = {}
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
+        old["config"] = _normalized_config(old.get("config"))
         same = {"config": old.get("config"), "seed": old.get("seed"), "count": old.get("count")} == key
         if resume and same:
             return old  # already complete

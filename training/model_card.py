@@ -36,6 +36,32 @@ def head_text(net: dict) -> str:
     return REGRESSION
 
 
+def fovea_files(model: Path, md: ModelMetadata) -> list[str]:
+    if md.fovea is None:
+        return []
+    f, sp = md.fovea, md.fovea.spec
+    path = model.parent / f.file
+    size = f" ({path.stat().st_size / 1e6:.1f} MB)" if path.is_file() else ""
+    return [f"- `{f.file}`{size}, the wrist fovea's second stage (`armpose_ros/fovea.py`): input `{f.input_name}` "
+            f"(N x 3 x {sp.size} x {sp.size}), a view of the full-resolution camera image around the first stage's "
+            f"wrist keypoints, +-{sp.half_width_m} m at their centroid; output `{f.output_name}`: fovea pixel and "
+            f"depth offset of the {len(f.keypoint_index)} keypoints on {', '.join(sp.links)}, which replace the first "
+            "stage's before the fit."]
+
+
+def fovea_training(fv: dict | None) -> list[str]:
+    if not fv:
+        return []
+    net, tc = fv.get("net", {}), fv.get("train_config", {})
+    an = fv.get("datagen_config", {}).get("fovea", {})
+    return [f"- Fovea network ({fv.get('parameters', 0) / 1e6:.2f} M parameters): the same encoder, pyramid and "
+            f"coordinate head at {net.get('input_size')} px, one depth offset per keypoint; trained on "
+            f"{fv.get('images')} fovea renders (seed {fv.get('seed')}; {fv.get('data_seconds', 0) / 60:.1f} min to "
+            f"render) whose anchors carry the first stage's error (std {an.get('anchor_noise_m')} m, "
+            f"{100 * an.get('outlier_prob', 0):.0f} % with {an.get('outlier_noise_m')} m); "
+            f"{fv.get('train_seconds', 0) / 60:.1f} min (budget {tc.get('time_budget_min')} min)."]
+
+
 def onnx_weights(model: Path) -> int:
     """Weights stored in the ONNX graph (batch norm folded; includes the small fixed geometry tensors)."""
     import numpy as np
@@ -65,7 +91,8 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
         f"- `{model.name}` ({model.stat().st_size / 1e6:.1f} MB), ONNX, input `{md.input_name}` "
         f"(N x 3 x {md.input.height} x {md.input.width}, RGB, normalized), output `{md.output_name}`.",
         f"- `{model.with_suffix('.json').name}`: kinematics, tool `{md.tool.name}`, viewpoints, camera, the input "
-        f"crop {list(md.input.crop)} of the camera image, normalization, {len(md.keypoints)} keypoints.", "",
+        f"crop {list(md.input.crop)} of the camera image, normalization, {len(md.keypoints)} keypoints.",
+        *fovea_files(model, md), "",
         "## Data", "",
         f"- {tr.get('images', '?')} synthetic images rendered with MuJoCo (EGL, llvmpipe) from the real KR6 visual "
         f"meshes of `rtb-data`, tool `{md.tool.name}`, at {md.input.width}x{md.input.height} through the workspace "
@@ -88,6 +115,7 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
         "autocast, channels_last, 2 threads, CPU only.",
         f"- Training time: {tr.get('train_seconds', 0) / 60:.1f} min ({len(rows)} epochs)"
         + (f"; final validation mean point error {float(rows[-1]['val_error_mm']):.1f} mm." if rows else "."),
+        *fovea_training(tr.get("fovea")),
         f"- Code version: {tr.get('code_version', {})}", "",
         "## Measured accuracy (`reports/evaluation.md`)", "",
         f"Fresh 640x480 renders from evaluation seeds, through the runtime path; {ev['n_sweep']} sweep images and "

@@ -1,13 +1,17 @@
 """One command from nothing to a shipped model: data, training, export, evaluation.
 
     python -m training.pipeline                      # the shipped model (about 2 h on 2 cores)
-    python -m training.pipeline --train-minutes 10 --count 5000 --out runs/small   # a quick try
+    python -m training.pipeline --train-minutes 10 --count 5000 --fovea-count 3000 --fovea-minutes 5 \
+        --out runs/small --name small                # a quick try
 
 Steps: render the training set (``training.datagen``, supersampled 2x), train the
 perspective generator for a fixed wall-time budget (``training.train``), export ONNX +
-metadata (``training.export``) into ``--model-dir``, and run the evaluation
-(``training.evaluate``) into ``--report-dir``.  The keypoints are the committed vertex
-reduction (``models/keypoints_<tool>.json``, made by ``python -m training.reduction``).
+metadata (``training.export``) into ``--model-dir``; then the wrist fovea's second stage
+(:mod:`armpose_ros.fovea`): render its data (``fovea.enabled``), train it for its own budget
+(``training.train_fovea``) and export it beside the first (``<name>_fovea.onnx``, added to the
+metadata); finally the evaluation (``training.evaluate``) into ``--report-dir``.  The keypoints
+are the committed vertex reduction (``models/keypoints_<tool>.json``, made by
+``python -m training.reduction``).
 """
 from __future__ import annotations
 
@@ -47,6 +51,10 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--head", default=None, choices=HEADS,
                    help="network head (default: training.network.NetConfig.head)")
+    p.add_argument("--fovea-count", type=int, default=120_000,
+                   help="fovea training images (120k: about 12 min to render); 0: no fovea stage")
+    p.add_argument("--fovea-minutes", type=float, default=30.0, help="training budget of the fovea's network")
+    p.add_argument("--fovea-data", type=Path, default=None, help="fovea dataset folder (default: data/fovea_<tool>)")
     a = p.parse_args(argv)
 
     from .datagen import generate
@@ -104,6 +112,8 @@ def main(argv=None):
     torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict()}, run / f"{name}.pt")
     print(f"exported {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB); data {t_data / 60:.1f} min, "
           f"training {t_train / 60:.1f} min")
+    if a.fovea_count > 0:
+        fovea_stage(a, md, run, name, data_seconds=t_data, train_seconds=t_train)
     if not a.skip_eval:
         from .evaluate import evaluate, markdown
 
@@ -111,6 +121,48 @@ def main(argv=None):
         r = evaluate(onnx_path, a.report_dir or default_report, a.eval_random,
                      torch_checkpoint=run / f"{name}.pt")
         print(markdown(r))
+
+
+def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds: float) -> None:
+    """Render the fovea's data, train its network and export it beside the main model (updating the metadata)."""
+    import torch
+
+    from .datagen import generate
+    from .export import export_fovea
+    from .network import NetConfig
+    from .train import TrainConfig
+    from .train_fovea import prepare_data
+    from .train_fovea import train as train_fovea
+
+    fdata = a.fovea_data or SOURCE_ROOT / "data" / f"fovea_{a.tool}"
+    size = 96
+    t0 = time.time()
+    manifest = generate(fdata, a.fovea_count, seed=a.seed, workers=a.workers, resume=True,
+                        overrides={"render": {"tool": a.tool, "supersample": 2, "width": size, "height": size},
+                                   "fovea": {"enabled": True, "size": size},
+                                   "distractors": {"occluder_prob": 0.3}})
+    t_data = time.time() - t0
+    if t_data < 60 and manifest.get("generation"):
+        t_data = float(manifest["generation"]["seconds"])
+    kp_path = SOURCE_ROOT / "models" / f"keypoints_{a.tool}.json"
+    images, tgt, R, z0, spec, sel = prepare_data(fdata, kp_path)
+    net_cfg = NetConfig(input_size=spec.size, n_views=1, n_points=len(sel))
+    cfg = TrainConfig(seed=a.seed, time_budget_min=a.fovea_minutes)
+    t1 = time.time()
+    frun = run / "fovea"
+    net = train_fovea(images, tgt, R, z0, spec, net_cfg, cfg, frun)
+    t_train = time.time() - t1
+    del images, tgt
+    md.extra.setdefault("training", {})["fovea"] = {
+        "dataset": str(fdata), "images": int(manifest["count"]), "seed": a.seed, "data_seconds": round(t_data, 1),
+        "train_seconds": round(t_train, 1), "train_config": cfg.__dict__, "net": net_cfg.to_dict(),
+        "parameters": sum(p.numel() for p in net.parameters()), "datagen_config": manifest["config"]}
+    md.extra["training"]["total_seconds"] = round(data_seconds + train_seconds + t_data + t_train, 1)
+    path = export_fovea(net, md, spec, sel, a.model_dir)
+    torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict(), "fovea": spec.to_dict(),
+                "keypoint_index": sel.tolist()}, run / f"{name}_fovea.pt")
+    print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB); fovea data {t_data / 60:.1f} min, "
+          f"training {t_train / 60:.1f} min")
 
 
 if __name__ == "__main__":
