@@ -17,8 +17,11 @@ Geometry (all in the calibrated camera's optical frame):
   always spans +-half_width_m metres at the anchor (scale-normalized: the wrist looks the same
   size at any distance).  Principal point at the image centre, ``(size - 1) / 2``.
 - The second network outputs, per wrist keypoint, its fovea pixel (u, v) and depth offset
-  ``dz`` (fovea z minus z0, metres); :meth:`FoveaView.lift` turns them back into camera-frame
-  points.
+  ``dz`` (metres) from the keypoints' centroid; with the anchor at the first stage's centroid
+  that centroid's depth is ``z0``, so :meth:`FoveaView.lift` (z = z0 + dz) turns them back into
+  camera-frame points.  The depth of the wrist as a whole thus stays the first stage's (the
+  fovea sees it only as a few per cent of scale); its shape, which sets joints 4-6, is the
+  fovea's.
 """
 from __future__ import annotations
 

@@ -38,7 +38,8 @@ def test_fovea_targets_are_the_keypoints_in_the_fovea(fovea_data):
                       [0, spec.size / 2 * z0[i] / spec.half_width_m, (spec.size - 1) / 2], [0, 0, 1]])
         v = FoveaView(R[i].astype(float), float(z0[i]), K)
         uv, dz = v.project(cam.to_camera(model.pose_points(q[i], P0, lab)))
-        assert np.allclose(tgt[i, :, :2], uv, atol=1e-3) and np.allclose(tgt[i, :, 2], dz, atol=1e-5)
+        # depth relative to the keypoints' centroid (the run time's anchor)
+        assert np.allclose(tgt[i, :, :2], uv, atol=1e-3) and np.allclose(tgt[i, :, 2], dz - dz.mean(), atol=1e-5)
     # the wrist is in the fovea: most keypoints inside it, near its centre on average
     inside = ((tgt[..., :2] > 0) & (tgt[..., :2] < spec.size - 1)).all(-1)
     assert inside.mean() > 0.9

@@ -129,9 +129,8 @@ def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds:
 
     from .datagen import generate
     from .export import export_fovea
-    from .network import NetConfig
     from .train import TrainConfig
-    from .train_fovea import prepare_data
+    from .train_fovea import fovea_net_config, prepare_data
     from .train_fovea import train as train_fovea
 
     fdata = a.fovea_data or SOURCE_ROOT / "data" / f"fovea_{a.tool}"
@@ -146,7 +145,7 @@ def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds:
         t_data = float(manifest["generation"]["seconds"])
     kp_path = SOURCE_ROOT / "models" / f"keypoints_{a.tool}.json"
     images, tgt, R, z0, spec, sel = prepare_data(fdata, kp_path)
-    net_cfg = NetConfig(input_size=spec.size, n_views=1, n_points=len(sel))
+    net_cfg = fovea_net_config(spec, len(sel))
     cfg = TrainConfig(seed=a.seed, time_budget_min=a.fovea_minutes)
     t1 = time.time()
     frun = run / "fovea"

@@ -40,6 +40,11 @@ from .train import (
 DEPTH_WEIGHT = 0.5  # loss units per cm of depth-offset error, beside the pixel cross-entropies (nats)
 
 
+def fovea_net_config(spec: FoveaSpec, n_points: int) -> NetConfig:
+    """The fovea network's shape: the first stage's, a little narrower at depth (6.5 MB of ONNX instead of 10.4)."""
+    return NetConfig(input_size=spec.size, n_views=1, n_points=n_points, widths=(32, 48, 96, 128, 192))
+
+
 def fovea_points(info: dict, keypoints_path: Path | None):
     """The keypoints the fovea refines: (indices into the keypoint list, their home points, labels), and the spec."""
     _cfg, model, _T_V, P_initial, labels = setup_targets({"image_size": info["image"]["width"], **info},
@@ -51,7 +56,8 @@ def fovea_points(info: dict, keypoints_path: Path | None):
 
 
 def fovea_targets(model, P_initial, labels, q, R, z0, camera: CameraModel, spec: FoveaSpec, chunk: int = 4096):
-    """(N, m, 3) float32: fovea pixel (u, v) and depth offset dz (m) of each keypoint, through the calibrated camera."""
+    """(N, m, 3) float32: fovea pixel (u, v) of each keypoint and its depth dz (m) relative to the keypoints'
+    centroid, through the calibrated camera (see :mod:`armpose_ros.fovea`)."""
     out = np.empty((len(q), len(P_initial), 3), np.float32)
     T = camera.T_camera_base
     c = (spec.size - 1) / 2
@@ -62,7 +68,9 @@ def fovea_targets(model, P_initial, labels, q, R, z0, camera: CameraModel, spec:
         f = spec.size / 2 * z0[i:i + chunk, None].astype(np.float64) / spec.half_width_m
         out[i:i + chunk, :, 0] = f * Xf[..., 0] / Xf[..., 2] + c
         out[i:i + chunk, :, 1] = f * Xf[..., 1] / Xf[..., 2] + c
-        out[i:i + chunk, :, 2] = Xf[..., 2] - z0[i:i + chunk, None]
+        # depth relative to the keypoints' own centroid: the network reads the wrist's shape, not the anchor's
+        # depth error (which the image shows only as a few % of scale); the run time adds the first stage's depth
+        out[i:i + chunk, :, 2] = Xf[..., 2] - Xf[..., 2].mean(axis=1, keepdims=True)
     return out
 
 
@@ -236,7 +244,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     t = time.time()
     images, tgt, R, z0, spec, sel = prepare_data(a.data, a.keypoints)
-    net_cfg = NetConfig(input_size=spec.size, n_views=1, n_points=len(sel))
+    net_cfg = fovea_net_config(spec, len(sel))
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                       time_budget_min=a.time_budget_min)
     train(images, tgt, R, z0, spec, net_cfg, cfg, a.out, resume=a.resume)
