@@ -108,3 +108,9 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     d["fovea"]["keypoint_index"] = [int(other[0])] + d["fovea"]["keypoint_index"][1:]
     with pytest.raises(ValueError, match="fovea keypoints lie on links"):
         ModelMetadata.from_dict(d)
+    # the node's loader says what is wrong when the fovea's file is missing
+    from armpose_ros.estimator import Estimator, ModelError
+
+    (out / md.fovea.file).unlink()
+    with pytest.raises(ModelError, match="fovea model file not found"):
+        Estimator.load(path)
