@@ -4,7 +4,8 @@ A publisher process sends 640x480 rgb8 images at ``--rate`` Hz (stamp = the wall
 publish) and joint states at 100 Hz; this process runs the real ``EstimatorNode`` with the
 given model and records every processed frame.  Reported, p50 and p99 in ms:
 
-* per stage, measured inside the node: decode, preprocess, onnx, fit (the whole
+* per stage, measured inside the node: decode, preprocess, onnx, fovea (the wrist's second
+  stage: sampling, its network, lifting; 0 for a model without one), fit (the whole
   ``PoseFitter.fit`` call), publish;
 * the fit split, measured offline on the same images: the pose estimator (eq. 4,
   ``PoseFitter.estimate``) and the optimizer with refinement (``fit`` minus ``estimate``);
@@ -260,7 +261,7 @@ def markdown(r: dict) -> str:
         "| stage | p50 (ms) | p99 (ms) |",
         "|---|---:|---:|",
     ]
-    for k in ("decode", "preprocess", "onnx"):
+    for k in ("decode", "preprocess", "onnx", "fovea"):
         lines.append(f"| {k} | {s[k]['p50']:.2f} | {s[k]['p99']:.2f} |")
     lines.append(f"| fit, total in the node | {s['fit']['p50']:.2f} | {s['fit']['p99']:.2f} |")
     lines.append(f"| &nbsp;&nbsp;pose estimator, eq. 4 (offline) | {fs['estimator_eq4']['p50']:.2f} | "
