@@ -40,9 +40,11 @@ from .train import (
 DEPTH_WEIGHT = 0.5  # loss units per cm of depth-offset error, beside the pixel cross-entropies (nats)
 
 
-def fovea_net_config(spec: FoveaSpec, n_points: int) -> NetConfig:
-    """The fovea network's shape: the first stage's, a little narrower at depth (6.5 MB of ONNX instead of 10.4)."""
-    return NetConfig(input_size=spec.size, n_views=1, n_points=n_points, widths=(32, 48, 96, 128, 192))
+def fovea_net_config(spec: FoveaSpec, n_points: int, stride: int = 8) -> NetConfig:
+    """The fovea network's shape: the first stage's, a little narrower at depth (6.5 MB of ONNX instead of 10.4);
+    ``stride``: of the feature map the coordinate head reads (8, or 4 for finer detail at more cost)."""
+    return NetConfig(input_size=spec.size, n_views=1, n_points=n_points, widths=(32, 48, 96, 128, 192),
+                     heatmap_stride=stride)
 
 
 def fovea_points(info: dict, keypoints_path: Path | None):
@@ -241,10 +243,11 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--stride", type=int, default=8, choices=(4, 8), help="feature stride of the coordinate head")
     a = p.parse_args(argv)
     t = time.time()
     images, tgt, R, z0, spec, sel = prepare_data(a.data, a.keypoints)
-    net_cfg = fovea_net_config(spec, len(sel))
+    net_cfg = fovea_net_config(spec, len(sel), a.stride)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                       time_budget_min=a.time_budget_min)
     train(images, tgt, R, z0, spec, net_cfg, cfg, a.out, resume=a.resume)
