@@ -176,6 +176,45 @@ class RobotModel:
         rel = rel[..., labels, :, :]  # (..., m, 4, 4)
         return np.einsum("...mij,mj->...mi", rel[..., :3, :3], P_initial) + rel[..., :3, 3]
 
+    # --- the spherical wrist's twin -----------------------------------------------------
+    @property
+    def has_wrist_flip(self) -> bool:
+        """True when the last three joints form a spherical wrist (axes through one point, the middle one
+        square to the others), as on the KR 6: then ``wrist_flip`` gives a second pose with the same flange."""
+        if getattr(self, "_wrist_flip", None) is None:
+            self._wrist_flip = False
+            if self.dof >= 3:
+                rng = np.random.default_rng(0)
+                q = rng.uniform(-2.0, 2.0, size=(4, self.dof))
+                a = self.link_frames(q)[:, -1]
+                b = self.link_frames(self._flip_mod(q))[:, -1]
+                self._wrist_flip = bool(np.abs(a - b).max() < 1e-9)
+        return self._wrist_flip
+
+    def _flip_mod(self, q) -> np.ndarray:
+        q = np.array(q, dtype=float, copy=True)
+        q[..., -3] += np.pi
+        q[..., -2] *= -1.0
+        q[..., -1] += np.pi
+        return q
+
+    def wrist_flip(self, q) -> np.ndarray | None:
+        """The spherical wrist's twin of q: (q4 + pi, -q5, q6 + pi), which puts the flange and the tool exactly
+        where q does (and moves links 4-5 by a few mm on the KR 6), so a camera cannot tell the two apart.
+        The angles are brought into the limits; None when the robot has no such wrist or the twin is outside."""
+        if not self.has_wrist_flip:
+            return None
+        f = self._flip_mod(np.asarray(q, dtype=float).reshape(self.dof))
+        two_pi = 2.0 * np.pi
+        for j in (self.dof - 3, self.dof - 1):
+            for k in (0, -1, 1, -2, 2):
+                if self.lower[j] <= f[j] + k * two_pi <= self.upper[j]:
+                    f[j] += k * two_pi
+                    break
+            else:
+                return None
+        return f if self.in_limits(f) else None
+
     def in_limits(self, q, margin: float = 0.0) -> np.ndarray:
         q = np.asarray(q)
         return np.all((q >= self.lower + margin) & (q <= self.upper - margin), axis=-1)

@@ -12,7 +12,12 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   confidence)", and never ERROR.  Its timers restart; a level already raised is
   kept (hidden while unchecked) until the joint is checked again and clears;
 * **no encoder value** at an image stamp (dropout, NaN): the joint keeps its
-  level and its timers; after ``stale_after_s`` without a comparison it is STALE.
+  level and its timers; after ``stale_after_s`` without a comparison it is STALE;
+* **image twins**: poses the camera cannot tell apart (``equivalent``, e.g. the
+  spherical wrist's flip ``RobotModel.wrist_flip``: joint 4 + 180 deg, joint 5
+  negated, joint 6 + 180 deg puts the flange and the tool at the same place) are
+  equally good readings of the image, so the encoder is compared with the twin
+  nearest to it; the reported estimate is that twin.
 
 Times are the image stamps (seconds), so replays at any speed behave the same.
 Levels use diagnostic_msgs' numbering (OK 0, WARN 1, ERROR 2, STALE 3).
@@ -127,8 +132,10 @@ class _Joint:
 
 
 class FaultMonitor:
-    def __init__(self, config: MonitorConfig):
+    def __init__(self, config: MonitorConfig, equivalent=None):
+        """``equivalent``: q -> the image-equivalent twin of an estimate (or None), e.g. ``RobotModel.wrist_flip``."""
         self.config = config
+        self.equivalent = equivalent
         self.warn = np.radians(np.asarray(config.warn_deg, dtype=float))
         self.error = np.radians(np.asarray(config.error_deg, dtype=float))
         self.reset()
@@ -161,6 +168,14 @@ class FaultMonitor:
         conf = np.asarray(confidence, dtype=float).reshape(n)
         enc = np.full(n, np.nan) if encoder is None else np.asarray(encoder, dtype=float).reshape(n)
         d = np.abs(wrap_angle(est - enc))
+        if self.equivalent is not None and np.all(np.isfinite(est)):
+            twin = self.equivalent(est)
+            if twin is not None:
+                dt = np.abs(wrap_angle(np.asarray(twin, dtype=float) - enc))
+                moved = np.abs(wrap_angle(twin - est)) > 1e-9  # the joints the twin changes
+                ok = moved & np.isfinite(enc)
+                if ok.any() and dt[ok].max() < d[ok].max():
+                    est, d = np.asarray(twin, dtype=float), dt
         out = []
         for j, name in enumerate(cfg.joint_names):
             st = self._joints[j]

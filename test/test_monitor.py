@@ -222,3 +222,38 @@ def test_rate_meter_and_window():
     for v in range(20):
         w.add(v)
     assert len(w) == 10 and w.last == 19 and w.percentile(50) == pytest.approx(14.5)
+
+
+def test_the_wrist_twin_is_not_an_alarm_but_a_single_joint_offset_still_is():
+    """The camera cannot tell q from its wrist flip (same flange and tool): an estimate that read the twin agrees
+    with a healthy encoder; a 15 deg offset on joint 5 (ERROR at 12) is still an ERROR on joint 5 alone."""
+    from training.robot_mesh import kr6
+
+    robot = kr6("gripper")[0].model
+    assert robot.has_wrist_flip
+    q = np.radians([20.0, -50.0, 30.0, 40.0, 35.0, -60.0])
+    tw = robot.wrist_flip(q)
+    assert np.allclose(robot.link_frames(q)[-1], robot.link_frames(tw)[-1], atol=1e-12)  # the same flange pose
+    assert np.degrees(np.abs(tw - q))[3:].min() > 30 and robot.in_limits(tw)
+    assert robot.wrist_flip(robot.wrist_flip(q)) is not None
+
+    def twin_estimate(t):
+        return robot.wrist_flip(motion(t))
+
+    mon = FaultMonitor(MonitorConfig(J, WARN, ERROR), equivalent=robot.wrist_flip)
+    _ts, lv = run(mon, 3.0, motion, estimate=twin_estimate)
+    assert (lv == Level.OK).all()
+    r = mon.reports()
+    assert np.allclose([x.estimate for x in r], motion(_ts[-1]), atol=1e-9)  # reported: the twin nearest the encoder
+    # without the twin the same frames are alarms on joints 4-6
+    _ts, lv = run(monitor(), 3.0, motion, estimate=twin_estimate)
+    assert (lv[-1, 3:] == Level.ERROR).all()
+
+    def enc(t):
+        e = motion(t)
+        e[4] += np.radians(15.0)
+        return e
+
+    mon = FaultMonitor(MonitorConfig(J, WARN, ERROR), equivalent=robot.wrist_flip)
+    ts, lv = run(mon, 3.0, enc, estimate=twin_estimate)
+    assert (np.delete(lv, 4, axis=1) == Level.OK).all() and lv[-1, 4] == Level.ERROR

@@ -125,6 +125,23 @@ def angle_errors(q, q_true) -> np.ndarray:
     return np.degrees(np.abs(wrap_angle(q - q_true)))
 
 
+def twin_resolved_errors(model, q, q_true) -> np.ndarray:
+    """Angle errors (deg) of the estimate or of its wrist twin (``RobotModel.wrist_flip``: the same flange and
+    tool, links 4-5 a few mm apart), whichever is nearer the truth on joints 4-6: what the fault monitor
+    compares with the encoder.  The plain errors when the robot has no such twin."""
+    e = angle_errors(q, q_true)
+    if not model.has_wrist_flip:
+        return e
+    out = e.copy()
+    for i in range(len(q)):
+        tw = model.wrist_flip(q[i])
+        if tw is not None:
+            et = angle_errors(tw, q_true[i])
+            if et[3:].max() < e[i, 3:].max():
+                out[i] = et
+    return out
+
+
 def add_metrics(model, P_initial, labels, q, q_true) -> dict:
     """ADD: mean distance (mm) of the keypoints posed at the estimate and at the truth; AUC over 0-100 mm."""
     d = np.linalg.norm(model.pose_points(q, P_initial, labels) - model.pose_points(q_true, P_initial, labels),
@@ -234,7 +251,13 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
         conf = rand["confidence"][m] >= 0.5  # the node's default min_confidence: what the monitor compares
         confident = [float(np.sqrt(np.mean(e_rd[conf[:, j], j] ** 2))) if conf[:, j].any() else None
                      for j in range(6)]
+        e_tw = twin_resolved_errors(md.robot, rand["q"][m], rand["q_true"])
+        vis90 = rand["visibility"][:, 1:7] >= 0.9
         report["modes"][m] = {
+            "random_rmse_twin_resolved_deg": np.sqrt((e_tw ** 2).mean(0)).tolist(),
+            "random_mae_twin_resolved_deg": e_tw.mean(0).tolist(),
+            "gt90_rmse_twin_resolved_deg": [float(np.sqrt(np.mean(e_tw[vis90[:, j], j] ** 2)))
+                                            if vis90[:, j].any() else None for j in range(6)],
             "sweep_rmse_deg": sweep_rmse,
             "random_rmse_confident_deg": confident,
             "random_confident_fraction": conf.mean(0).tolist(),
@@ -305,7 +328,18 @@ def markdown(r: dict) -> str:
         lines.append(f"| random MAE | {m} | " + " | ".join(_f(v, 2) for v in mm["random_mae_deg"]) + " |")
         lines.append(f"| random, confidence >= 0.5 | {m} | "
                      + " | ".join(_f(v, 2) for v in mm["random_rmse_confident_deg"]) + " |")
-    lines += ["", "![Fig. 9](fig9_sweep.png)", ""]
+        if "random_rmse_twin_resolved_deg" in mm:
+            lines.append(f"| random, wrist twin resolved | {m} | "
+                         + " | ".join(_f(v, 2) for v in mm["random_rmse_twin_resolved_deg"]) + " |")
+            lines.append(f"| random MAE, wrist twin resolved | {m} | "
+                         + " | ".join(_f(v, 2) for v in mm["random_mae_twin_resolved_deg"]) + " |")
+            lines.append(f"| link visibility > 90 %, wrist twin resolved | {m} | "
+                         + " | ".join(_f(v, 2) for v in mm["gt90_rmse_twin_resolved_deg"]) + " |")
+    lines += ["", "Wrist twin: joint 4 + 180 deg, joint 5 negated, joint 6 + 180 deg puts the flange and the tool "
+              "exactly where the estimate has them and moves links 4-5 by 4-7 mm (mean over their surface), so the "
+              "image hardly tells the two apart; the fault monitor compares the encoder with the nearer one. The "
+              "rows above without that note are the plain errors, comparable with the paper's.", "",
+              "![Fig. 9](fig9_sweep.png)", ""]
     lines += ["## Table II: RMSE (deg) by visibility of the joint's link", "",
               "Bins: 30 = [20, 40) %, 50 = [40, 60) %, 70 = [60, 80) %, >90 = [90, 100] %. Cells: ours (count) "
               "/ paper.", "", "| link | mode | 30 % | 50 % | 70 % | >90 % |", "|---|---|---|---|---|---|"]

@@ -235,7 +235,10 @@ class EstimatorNode(Node):
                                 tuple(p["error_threshold_deg"]), float(p["persistence_s"]),
                                 float(p["clear_fraction"]), float(p["clear_time_s"]), float(p["min_confidence"]),
                                 stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])))
-            self.monitor = FaultMonitor(cfg)
+            robot = getattr(estimator, "robot", None)
+            # poses the camera cannot tell apart (the spherical wrist's flip): compare the encoder with the nearer one
+            twin = robot.wrist_flip if robot is not None and getattr(robot, "has_wrist_flip", False) else None
+            self.monitor = FaultMonitor(cfg, equivalent=twin)
             self.buffer = EncoderBuffer(self.joint_names, list(p["encoder_joint_names"]),
                                         float(p["sync_tolerance_s"]), float(p["encoder_history_s"]),
                                         stale_after_s=float(p["encoder_timeout_s"]))
