@@ -127,6 +127,9 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
         gt90 = [r["table_II"][str(k)][">90"]["rmse"] for k in range(1, 7)]
         lines.append(f"| {m} | visibility > 90 % RMSE (deg) | "
                      + " | ".join("–" if v is None else f"{v:.2f}" for v in gt90) + " |")
+        if "random_rmse_twin_resolved_deg" in r:  # the wrist twin taken nearer the truth (as the monitor does)
+            lines.append(f"| {m} | random RMSE, wrist twin resolved (deg) | "
+                         + " | ".join(f"{v:.2f}" for v in r["random_rmse_twin_resolved_deg"]) + " |")
     ref = ev["modes"].get("refine", next(iter(ev["modes"].values())))
     lines += ["", f"ADD (refine): mean {ref['ADD_mean_mm']:.1f} mm, AUC 0-100 mm {ref['ADD_AUC_0_100mm']:.3f}.", "",
               "## Limits", "",

@@ -41,7 +41,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data/train_<tool>)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
-    p.add_argument("--train-minutes", type=float, default=90.0)
+    p.add_argument("--train-minutes", type=float, default=58.0,
+                   help="first stage's training budget (the 2 h: 16 min + 58 min, fovea 10 min + 28 min, loading)")
     p.add_argument("--name", default=None, help="model name (default: kr6r900sixx, or kr6r900sixx_<tool>)")
     p.add_argument("--model-dir", type=Path, default=SOURCE_ROOT / "models")
     p.add_argument("--report-dir", type=Path, default=None,
@@ -51,9 +52,9 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--head", default=None, choices=HEADS,
                    help="network head (default: training.network.NetConfig.head)")
-    p.add_argument("--fovea-count", type=int, default=120_000,
-                   help="fovea training images (120k: about 12 min to render); 0: no fovea stage")
-    p.add_argument("--fovea-minutes", type=float, default=30.0, help="training budget of the fovea's network")
+    p.add_argument("--fovea-count", type=int, default=100_000,
+                   help="fovea training images (100k: about 10 min to render); 0: no fovea stage")
+    p.add_argument("--fovea-minutes", type=float, default=28.0, help="training budget of the fovea's network")
     p.add_argument("--fovea-data", type=Path, default=None, help="fovea dataset folder (default: data/fovea_<tool>)")
     a = p.parse_args(argv)
 
