@@ -161,12 +161,26 @@ class Estimator:
         q_ref = self._q_prev if (self.track and self._q_prev is not None) else None
         res = self.fitter.fit(P, mask=None if mask.all() else mask, q_ref=q_ref)
         t3 = time.perf_counter()
-        q = np.asarray(res.q, dtype=float)
+        q = self._continuous(np.asarray(res.q, dtype=float))
         self._q_prev = q
         return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
                         points=P, residual=np.asarray(res.residual), stamp=stamp,
                         timings={"preprocess": t1 - t0, "onnx": t2 - t1, "fovea": t_fovea, "fit": t3 - t2 - t_fovea},
                         iterations=int(res.iterations), mode=str(res.mode))
+
+    def _continuous(self, q: np.ndarray) -> np.ndarray:
+        """With tracking, of the pose and its wrist twin (``RobotModel.wrist_flip``, the same image) the one nearer
+        the previous estimate, so the published wrist does not jump between the two."""
+        robot = self.metadata.robot
+        if not (self.track and self._q_prev is not None and robot.has_wrist_flip):
+            return q
+        tw = robot.wrist_flip(q)
+        if tw is None:
+            return q
+        from .kinematics import wrap_angle
+
+        d = np.abs(wrap_angle(q - self._q_prev))[3:].max()
+        return tw if np.abs(wrap_angle(tw - self._q_prev))[3:].max() < d else q
 
     def reset(self) -> None:
         self._q_prev = None

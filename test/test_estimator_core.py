@@ -70,6 +70,21 @@ def test_clean_clouds_give_the_true_pose_with_high_confidence(estimator):
                                atol=1e-9)
 
 
+def test_tracking_keeps_the_wrist_twin_nearer_the_previous_estimate(estimator):
+    """The wrist twin is the same image: with tracking, the estimator stays on the branch it was on."""
+    q = np.radians([20.0, -50.0, 40.0, 30.0, -25.0, 60.0])
+    robot = estimator.metadata.robot
+    tw = robot.wrist_flip(q)
+    rt = _ExactRuntime(estimator.metadata, q)
+    core = Estimator(rt)
+    core._q_prev = tw.copy()  # the previous frame read the twin
+    est = core.estimate(np.zeros((480, 640, 3), np.uint8))
+    assert np.degrees(np.abs(est.q - tw)).max() < 1e-3  # the same image, the tracked branch
+    core.reset()
+    est = core.estimate(np.zeros((480, 640, 3), np.uint8))
+    np.testing.assert_allclose(est.q, q, atol=1e-6)  # no history: the fit's own answer
+
+
 def _copy_model(tiny_model, tmp_path):
     onnx = tmp_path / "m.onnx"
     shutil.copy(tiny_model, onnx)
