@@ -299,7 +299,7 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--rate", type=float, default=30.0)
-    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the node's default)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
     ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
                     help="the node's image subscription QoS (its image_reliability parameter)")

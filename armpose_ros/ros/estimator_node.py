@@ -74,7 +74,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
     "input_problem_hold_s": (5.0, "an input problem (bad image, bad joint_states, ...) keeps the pipeline at "
                                   "WARN for this long (s)"),
-    "onnx_threads": (2, "onnxruntime intra-op threads"),
+    "onnx_threads": (1, "onnxruntime intra-op threads (1: on 2 cores the image transport and executor need the other)"),
     "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
                            "least squares)"),
     "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
