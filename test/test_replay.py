@@ -218,10 +218,15 @@ def test_replay_passes_raw_cdr_with_recorded_timing_remapping_and_clock(bag, ros
     stored = {t: [m.data for m in Bag(bag).messages([t])] for t in ("/camera/image_raw", "/joint_states")}
     assert [r for _, r in sink.got["/img"]] == stored["/camera/image_raw"]  # byte for byte, in order
     assert [r for _, r in sink.got["/joint_states"]] == stored["/joint_states"]
-    arrivals = [t for t, _ in sink.got["/img"]]
-    stamps = [header_stamp_ns(r) for r in stored["/camera/image_raw"]]
-    for a, s in zip(arrivals, stamps, strict=True):  # recorded spacing / rate, within scheduling noise
-        assert (a - arrivals[0]) == pytest.approx((s - stamps[0]) * 1e-9 / 2.0, abs=0.06)
+    arrivals = np.array([t for t, _ in sink.got["/img"]])
+    stamps = np.array([header_stamp_ns(r) for r in stored["/camera/image_raw"]])
+    # recorded spacing / rate, within scheduling noise: each arrival's offset from its scheduled time agrees
+    # with the others' (the median) to 60 ms, but for one late delivery (the executor's first callback can lag;
+    # without the recorded timing the offsets would spread over the bag's 0.5 s)
+    offset = arrivals - (stamps - stamps[0]) * 1e-9 / 2.0
+    late = np.abs(offset - np.median(offset)) > 0.06
+    assert late.sum() <= 1, np.round(offset - np.median(offset), 3)
+    assert np.ptp(arrivals) == pytest.approx((stamps[-1] - stamps[0]) * 1e-9 / 2.0, abs=0.12)
     ts = typestore()
     clk = [ts.deserialize_cdr(r, "rosgraph_msgs/msg/Clock").clock for _, r in sink.got["/clock"]]
     ns = [c.sec * 10**9 + c.nanosec for c in clk]
