@@ -39,8 +39,8 @@ armpose_estimator:
 
     # Runtime.
     # onnxruntime intra-op threads. 1 on a 2-core machine: the image transport and the executor need
-    # the other core (run v3's two-stage model in benchmarks/node_latency.py: end-to-end p50 33.8 ms
-    # with 1 thread, 55.5 ms with 2).
+    # the other core (run v3's two-stage model in benchmarks/node_latency.py, three runs each:
+    # end-to-end p50 34-51 ms with 1 thread, 55-59 ms with 2).
     onnx_threads: 1
     fit_mode: refine                    # paper | refine
     # reliable | best_effort. A reliable subscription needs a reliable publisher (image_transport's
