@@ -131,6 +131,80 @@ def image_targets(targets: np.ndarray, T_V: np.ndarray, K: np.ndarray, T_base_ca
     return (uvw[..., :2] / uvw[..., 2:3]).astype(np.float32)
 
 
+def split_indices(n: int, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
+    """(validation indices, training indices, the run's generator): a fixed split from the seed."""
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(n)
+    n_val = max(1, int(n * cfg.val_fraction))
+    return np.sort(perm[:n_val]), perm[n_val:], rng
+
+
+def resume_from(ckpt: Path, net, opt, log=print) -> tuple[int, float, float]:
+    """Load ``last.pt`` into net and optimizer: (first epoch to run, best validation error, elapsed seconds)."""
+    state = torch.load(ckpt, weights_only=False)
+    net.load_state_dict(state["net"])
+    opt.load_state_dict(state["opt"])
+    log(f"resumed from {ckpt} at epoch {state['epoch'] + 1}")
+    return state["epoch"] + 1, state["best"], state.get("elapsed_s", 0.0)
+
+
+def write_csv_row(path: Path, row: dict, fresh: bool) -> None:
+    """Append a row to the run's CSV log; ``fresh``: start the file (with its header)."""
+    with path.open("w" if fresh else "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if fresh:
+            w.writeheader()
+        w.writerow(row)
+
+
+def save_checkpoints(out_dir: Path, net, opt, epoch: int, best: float, improved: bool, elapsed_s: float,
+                     extra: dict) -> None:
+    """``best.pt`` (weights + ``extra``) when the validation improved, and ``last.pt`` (all to resume) always."""
+    if improved:
+        torch.save({"net": net.state_dict(), **extra}, out_dir / "best.pt")
+    torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "best": best,
+                "elapsed_s": elapsed_s, **extra}, out_dir / "last.pt")
+
+
+@dataclass
+class Run:
+    """The bookkeeping a training loop shares: schedule over steps or wall time, resume point, CSV log."""
+
+    steps_per_epoch: int
+    total_steps: int
+    budget_s: float
+    sched: Schedule
+    start_epoch: int
+    best: float
+    csv_path: Path
+    new_csv: bool
+    g: torch.Generator
+    t_start: float
+    step_count: int
+    max_epochs: int
+
+    @staticmethod
+    def start(net, opt, cfg: TrainConfig, out_dir: Path, n_train: int, resume: bool, log=print) -> Run:
+        """Warm-up then cosine decay on the fraction of the run done (steps, or wall time with a time budget);
+        with ``resume``, continue from ``out_dir/last.pt`` (weights, optimizer, epoch, elapsed time)."""
+        steps = n_train // cfg.batch
+        start_epoch, best, elapsed_before = 0, math.inf, 0.0
+        ckpt = out_dir / "last.pt"
+        if resume and ckpt.is_file():
+            start_epoch, best, elapsed_before = resume_from(ckpt, net, opt, log)
+        csv_path = out_dir / "log.csv"
+        budget_s = cfg.time_budget_min * 60.0
+        return Run(steps, steps * cfg.epochs, budget_s, Schedule(cfg.lr), start_epoch, best, csv_path,
+                   not (resume and csv_path.is_file()), torch.Generator().manual_seed(cfg.seed + start_epoch),
+                   time.time() - elapsed_before, start_epoch * steps, cfg.epochs if not budget_s else 10_000)
+
+    def fraction(self) -> float:
+        return (time.time() - self.t_start) / self.budget_s if self.budget_s else self.step_count / self.total_steps
+
+    def fresh_csv(self, epoch: int) -> bool:
+        return self.new_csv and epoch == self.start_epoch
+
+
 def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
           resume: bool = False, log=print, geometry: LiftGeometry | None = None, uv_targets: np.ndarray | None = None):
     from tqdm import tqdm
@@ -138,11 +212,8 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out_dir.mkdir(parents=True, exist_ok=True)
-    N = len(images)
-    rng = np.random.default_rng(cfg.seed)
-    perm = rng.permutation(N)
-    n_val = max(1, int(N * cfg.val_fraction))
-    val_idx, train_idx = np.sort(perm[:n_val]), perm[n_val:]
+    val_idx, train_idx, rng = split_indices(len(images), cfg)
+    n_val = len(val_idx)
     imgs = torch.from_numpy(images)
     tgt = torch.from_numpy(targets)
     uvt = None if uv_targets is None else torch.from_numpy(uv_targets)
@@ -152,31 +223,12 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
         raise ValueError(f"the {net_cfg.head} head needs the camera geometry (train.lift_geometry)")
     net = build_network(net_cfg, geometry, mean, std).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = len(train_idx) // cfg.batch
-    total = steps_per_epoch * cfg.epochs
-    # warm-up then cosine decay, on the fraction of the run done: steps, or wall time with a time budget
-    budget_s = cfg.time_budget_min * 60.0
-    elapsed_before = 0.0
-    sched = Schedule(cfg.lr)
-    start_epoch, best = 0, math.inf
-    ckpt = out_dir / "last.pt"
-    if resume and ckpt.is_file():
-        state = torch.load(ckpt, weights_only=False)
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        start_epoch, best = state["epoch"] + 1, state["best"]
-        elapsed_before = state.get("elapsed_s", 0.0)
-        log(f"resumed from {ckpt} at epoch {start_epoch}")
+    run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
+    steps_per_epoch, best = run.steps_per_epoch, run.best
     log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val images; "
         f"{steps_per_epoch} steps per epoch")
-    csv_path = out_dir / "log.csv"
-    new_csv = not (resume and csv_path.is_file())
-    g = torch.Generator().manual_seed(cfg.seed + start_epoch)
-    t_start = time.time() - elapsed_before
-    step_count = start_epoch * steps_per_epoch
-    max_epochs = cfg.epochs if not budget_s else 10_000
-    done = False
-    for epoch in range(start_epoch, max_epochs):
+    g, done = run.g, False
+    for epoch in range(run.start_epoch, run.max_epochs):
         net.train()
         order = torch.from_numpy(rng.permutation(train_idx))
         t0, running = time.time(), 0.0
@@ -187,7 +239,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
             if cfg.augment:
                 x = augment(x, g, cfg.shift_px, cfg.scale)
             y = tgt[b]
-            frac = (time.time() - t_start) / budget_s if budget_s else step_count / total
+            frac = run.fraction()
             w_hm = cfg.heatmap_weight * max(0.0, 1.0 - frac)
             if uvt is not None and w_hm > 0 and hasattr(net, "forward_with_logits"):
                 with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -199,9 +251,9 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
                 loss = F.smooth_l1_loss(pred, y, beta=0.01)  # metres; L1 beyond 1 cm
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            sched.apply(opt, frac)
+            run.sched.apply(opt, frac)
             opt.step()
-            step_count += 1
+            run.step_count += 1
             running += F.smooth_l1_loss(pred.detach(), y, beta=0.01).item()
             if frac >= 1.0:
                 done = True
@@ -213,22 +265,17 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
         val_mm = evaluate(net, imgs[val_idx], tgt[val_idx]) * 1000
         row = {"epoch": epoch + 1, "train_loss_mm": running / n_steps * 1000, "val_error_mm": val_mm,
                "lr": opt.param_groups[0]["lr"], "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt,
-               "elapsed_min": (time.time() - t_start) / 60}
-        with csv_path.open("a" if not new_csv or epoch > start_epoch else "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new_csv and epoch == start_epoch:
-                w.writeheader()
-            w.writerow(row)
+               "elapsed_min": (time.time() - run.t_start) / 60}
+        write_csv_row(run.csv_path, row, fresh=run.fresh_csv(epoch))
         log(f"epoch {epoch + 1}: train {row['train_loss_mm']:.1f} mm, val {val_mm:.1f} mm mean point error, "
             f"{row['img_per_s']:.0f} img/s")
-        if val_mm < best:
-            best = val_mm
-            torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict()}, out_dir / "best.pt")
-        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "best": best,
-                    "elapsed_s": time.time() - t_start, "cfg": net_cfg.to_dict()}, ckpt)
-        plot_curves(csv_path, out_dir / "curves.png")
+        improved = val_mm < best
+        best = min(best, val_mm)
+        save_checkpoints(out_dir, net, opt, epoch, best, improved, time.time() - run.t_start,
+                         {"cfg": net_cfg.to_dict()})
+        plot_curves(run.csv_path, out_dir / "curves.png")
         if done:
-            log(f"schedule finished after epoch {epoch + 1} ({(time.time() - t_start) / 60:.1f} min)")
+            log(f"schedule finished after epoch {epoch + 1} ({(time.time() - run.t_start) / 60:.1f} min)")
             break
     state = torch.load(out_dir / "best.pt", weights_only=False)
     net.load_state_dict(state["net"])

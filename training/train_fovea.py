@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import time
 from pathlib import Path
 
@@ -27,14 +26,17 @@ from armpose_ros.fovea import FoveaSpec
 
 from .network import FoveaNet, NetConfig, count_parameters
 from .train import (
-    Schedule,
+    Run,
     TrainConfig,
     augment,
     load_training_arrays,
     normalize,
     reexec_with_malloc_env,
+    save_checkpoints,
     setup_targets,
+    split_indices,
     to_input,
+    write_csv_row,
 )
 
 DEPTH_WEIGHT = 0.5  # loss units per cm of depth-offset error, beside the pixel cross-entropies (nats)
@@ -109,36 +111,18 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out_dir.mkdir(parents=True, exist_ok=True)
-    N = len(images)
-    rng = np.random.default_rng(cfg.seed)
-    perm = rng.permutation(N)
-    n_val = max(1, int(N * cfg.val_fraction))
-    val_idx, train_idx = np.sort(perm[:n_val]), perm[n_val:]
+    val_idx, train_idx, rng = split_indices(len(images), cfg)
+    n_val = len(val_idx)
     imgs, tgt = torch.from_numpy(images), torch.from_numpy(targets)
     Rt, zt = torch.from_numpy(R.astype(np.float32)), torch.from_numpy(z0.astype(np.float32))
     net = FoveaNet(net_cfg).to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = len(train_idx) // cfg.batch
-    total = steps_per_epoch * cfg.epochs
-    budget_s = cfg.time_budget_min * 60.0
-    sched = Schedule(cfg.lr)
-    start_epoch, best, elapsed_before = 0, math.inf, 0.0
-    ckpt = out_dir / "last.pt"
-    if resume and ckpt.is_file():
-        state = torch.load(ckpt, weights_only=False)
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        start_epoch, best, elapsed_before = state["epoch"] + 1, state["best"], state.get("elapsed_s", 0.0)
-        log(f"resumed from {ckpt} at epoch {start_epoch}")
+    run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
+    steps_per_epoch, best = run.steps_per_epoch, run.best
     log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val fovea images; "
         f"{net_cfg.n_points} keypoints; {steps_per_epoch} steps per epoch")
-    csv_path = out_dir / "log.csv"
-    new_csv = not (resume and csv_path.is_file())
-    g = torch.Generator().manual_seed(cfg.seed + start_epoch)
-    t_start = time.time() - elapsed_before
-    step_count = start_epoch * steps_per_epoch
-    done = False
-    for epoch in range(start_epoch, cfg.epochs if not budget_s else 10_000):
+    g, done = run.g, False
+    for epoch in range(run.start_epoch, run.max_epochs):
         net.train()
         order = torch.from_numpy(rng.permutation(train_idx))
         t0, running = time.time(), 0.0
@@ -156,10 +140,10 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
             loss = ce + DEPTH_WEIGHT * ld
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            frac = (time.time() - t_start) / budget_s if budget_s else step_count / total
-            sched.apply(opt, frac)
+            frac = run.fraction()
+            run.sched.apply(opt, frac)
             opt.step()
-            step_count += 1
+            run.step_count += 1
             running += loss.item()
             if frac >= 1.0:
                 done = True
@@ -170,23 +154,17 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
         n_steps = step + 1
         val = validate(net, imgs[val_idx], tgt[val_idx], Rt[val_idx], zt[val_idx], spec)
         row = {"epoch": epoch + 1, "train_loss": running / n_steps, **val, "lr": opt.param_groups[0]["lr"],
-               "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt, "elapsed_min": (time.time() - t_start) / 60}
-        with csv_path.open("a" if not new_csv or epoch > start_epoch else "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new_csv and epoch == start_epoch:
-                w.writeheader()
-            w.writerow(row)
+               "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt, "elapsed_min": (time.time() - run.t_start) / 60}
+        write_csv_row(run.csv_path, row, fresh=run.fresh_csv(epoch))
         log(f"epoch {epoch + 1}: loss {row['train_loss']:.3f}, val {val['val_error_mm']:.1f} mm "
             f"({val['val_pixel_px']:.2f} px, depth {val['val_depth_mm']:.1f} mm), {row['img_per_s']:.0f} img/s")
-        if val["val_error_mm"] < best:
-            best = val["val_error_mm"]
-            torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict(), "fovea": spec.to_dict()},
-                       out_dir / "best.pt")
-        torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "epoch": epoch, "best": best,
-                    "elapsed_s": time.time() - t_start, "cfg": net_cfg.to_dict(), "fovea": spec.to_dict()}, ckpt)
-        plot_fovea_curves(csv_path, out_dir / "curves.png")
+        improved = val["val_error_mm"] < best
+        best = min(best, val["val_error_mm"])
+        save_checkpoints(out_dir, net, opt, epoch, best, improved, time.time() - run.t_start,
+                         {"cfg": net_cfg.to_dict(), "fovea": spec.to_dict()})
+        plot_fovea_curves(run.csv_path, out_dir / "curves.png")
         if done:
-            log(f"schedule finished after epoch {epoch + 1} ({(time.time() - t_start) / 60:.1f} min)")
+            log(f"schedule finished after epoch {epoch + 1} ({(time.time() - run.t_start) / 60:.1f} min)")
             break
     state = torch.load(out_dir / "best.pt", weights_only=False)
     net.load_state_dict(state["net"])
