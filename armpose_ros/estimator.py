@@ -24,6 +24,7 @@ import numpy as np
 
 from .camera import CameraModel
 from .inference import ModelFiles, PerspectiveGeneratorRuntime
+from .kinematics import wrap_angle
 from .metadata import ModelMetadata
 
 
@@ -177,8 +178,6 @@ class Estimator:
         tw = robot.wrist_flip(q)
         if tw is None:
             return q
-        from .kinematics import wrap_angle
-
         d = np.abs(wrap_angle(q - self._q_prev))[3:].max()
         return tw if np.abs(wrap_angle(tw - self._q_prev))[3:].max() < d else q
 

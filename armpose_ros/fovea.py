@@ -135,9 +135,10 @@ def fovea_maps(camera: CameraModel, view: FoveaView, size: int) -> tuple[np.ndar
     return u, v
 
 
-def outside_mask(camera: CameraModel, view: FoveaView, size: int) -> np.ndarray | None:
-    """(size, size) bool of fovea pixels that fall outside the real image (sampled as zeros), or None."""
-    u, v = fovea_maps(camera, view, size)
+def outside_mask(camera: CameraModel, view: FoveaView, size: int, maps=None) -> np.ndarray | None:
+    """(size, size) bool of fovea pixels that fall outside the real image (sampled as zeros), or None;
+    ``maps``: :func:`fovea_maps` if already computed."""
+    u, v = fovea_maps(camera, view, size) if maps is None else maps
     out = (u < -0.5) | (v < -0.5) | (u > camera.width - 0.5) | (v > camera.height - 0.5)
     return out if out.any() else None
 
@@ -152,7 +153,7 @@ def sample_fovea(image: np.ndarray, camera: CameraModel, view: FoveaView, size: 
 
     u, v = fovea_maps(camera, view, size)
     out = cv2.remap(image, u, v, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    m = outside_mask(camera, view, size)
+    m = outside_mask(camera, view, size, maps=(u, v))
     if m is not None:
         out[m] = 0
     return out

@@ -215,7 +215,7 @@ class SampleGenerator:
         return replace(self.setup.render_camera, width=W, height=H, K=K, T_base_camera=full.T_base_camera)
 
     def _fovea_view(self, q, full: CameraModel, rng):
-        """The fovea of this image (calibrated camera frame) and the camera that renders it (the jittered one's)."""
+        """The fovea of this image in the calibrated camera's frame, and what it is for the jittered camera."""
         from armpose_ros.fovea import FoveaView
 
         fv = self.cfg.fovea
@@ -225,7 +225,7 @@ class SampleGenerator:
         anchor = anchor + rng.normal(size=3) * np.asarray(fv.outlier_noise_m if big else fv.anchor_noise_m)
         anchor[2] = max(anchor[2], 0.3)
         view = FoveaView.at(self.fovea, anchor)
-        return view, self._jittered(view, full).camera(full, self.fovea.size, self.ss)
+        return view, self._jittered(view, full)
 
     def _jittered(self, view, full: CameraModel):
         """The fovea that the run time's sampling of a real image from the jittered camera amounts to.
@@ -261,11 +261,12 @@ class SampleGenerator:
         q = q_sampled if q is None else np.asarray(q, dtype=float)
         full = jitter_camera(self.setup.camera, cfg.camera_jitter, rng)
         T = self.checker.link_frames(q)
-        view = None
+        view = jview = None
         if self.fovea is not None:
             # the anchor's error from a stream of its own: the scene stays the one the same index shows without
             # the fovea
-            view, cam_hi = self._fovea_view(q, full, np.random.default_rng([self.seed, int(index), 1]))
+            view, jview = self._fovea_view(q, full, np.random.default_rng([self.seed, int(index), 1]))
+            cam_hi = jview.camera(full, self.fovea.size, self.ss)
         else:
             cam_hi = self.stored_camera(full, self.ss)
         S = self.samples
@@ -279,8 +280,8 @@ class SampleGenerator:
         if view is not None:  # fovea pixels outside the real image: the run time samples zeros there
             from armpose_ros.fovea import outside_mask
 
-            outside_hi = outside_mask(full, self._jittered(view, full), self.fovea.size * self.ss)
-            outside = outside_mask(full, self._jittered(view, full), self.fovea.size)
+            outside_hi = outside_mask(full, jview, self.fovea.size * self.ss)
+            outside = outside_mask(full, jview, self.fovea.size)
         if outside_hi is not None:
             rgb[outside_hi] = 0
             mask[outside_hi] = 0
@@ -292,7 +293,7 @@ class SampleGenerator:
             mask = np.ascontiguousarray(mask[r::c, r::c])
             depth = np.ascontiguousarray(depth[r::c, r::c])
         if view is not None:
-            cam = self._jittered(view, full).camera(full, self.fovea.size)
+            cam = jview.camera(full, self.fovea.size)
         else:
             cam = self.stored_camera(full) if self.ss > 1 else cam_hi
         rgb = degrade_image(rgb, cfg.noise, cfg.blur, rng)
