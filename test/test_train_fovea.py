@@ -108,6 +108,21 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     d["fovea"]["keypoint_index"] = [int(other[0])] + d["fovea"]["keypoint_index"][1:]
     with pytest.raises(ValueError, match="fovea keypoints lie on links"):
         ModelMetadata.from_dict(d)
+    # the evaluation runs the fovea on its fresh renders and reports the twin-resolved errors
+    from training.evaluate import evaluate
+
+    r = evaluate(path, tmp_path / "eval", n_random=4, sweep_step=120.0, quick=True, progress=False)
+    assert r["timing_ms"]["fovea"]["p50"] > 0
+    m = r["modes"]["refine"]
+    tw, plain = np.array(m["random_mae_twin_resolved_deg"]), np.array(m["random_mae_deg"])
+    assert np.allclose(tw[:3], plain[:3])  # the twin changes the wrist only
+    from training.evaluate import angle_errors, twin_resolved_errors
+
+    raw = np.load(tmp_path / "eval" / "evaluation_raw.npz")
+    e_tw = twin_resolved_errors(md.robot, raw["rand_q_refine"], raw["rand_q_true"])
+    e = angle_errors(raw["rand_q_refine"], raw["rand_q_true"])
+    assert np.allclose(e_tw.mean(0), tw) and np.all(e_tw[:, 3:].max(1) <= e[:, 3:].max(1) + 1e-9)
+    assert "wrist twin resolved" in (tmp_path / "eval" / "evaluation.md").read_text()
     # the node's loader says what is wrong when the fovea's file is missing
     from armpose_ros.estimator import Estimator, ModelError
 
