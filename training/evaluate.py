@@ -258,6 +258,11 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             "random_mae_twin_resolved_deg": e_tw.mean(0).tolist(),
             "gt90_rmse_twin_resolved_deg": [float(np.sqrt(np.mean(e_tw[vis90[:, j], j] ** 2)))
                                             if vis90[:, j].any() else None for j in range(6)],
+            # what the monitor compares: confident estimates (min_confidence 0.5), the twin nearer the encoder
+            "random_mae_twin_resolved_confident_deg": [float(e_tw[conf[:, j], j].mean()) if conf[:, j].any()
+                                                       else None for j in range(6)],
+            "random_median_twin_resolved_confident_deg": [float(np.median(e_tw[conf[:, j], j]))
+                                                          if conf[:, j].any() else None for j in range(6)],
             "sweep_rmse_deg": sweep_rmse,
             "random_rmse_confident_deg": confident,
             "random_confident_fraction": conf.mean(0).tolist(),
@@ -335,6 +340,13 @@ def markdown(r: dict) -> str:
                          + " | ".join(_f(v, 2) for v in mm["random_mae_twin_resolved_deg"]) + " |")
             lines.append(f"| link visibility > 90 %, wrist twin resolved | {m} | "
                          + " | ".join(_f(v, 2) for v in mm["gt90_rmse_twin_resolved_deg"]) + " |")
+        if "random_mae_twin_resolved_confident_deg" in mm:
+            lines.append(f"| random MAE, confidence >= 0.5, wrist twin resolved | {m} | "
+                         + " | ".join(_f(v, 2) for v in mm["random_mae_twin_resolved_confident_deg"]) + " |")
+            lines.append(f"| random median, confidence >= 0.5, wrist twin resolved | {m} | "
+                         + " | ".join(_f(v, 2) for v in mm["random_median_twin_resolved_confident_deg"]) + " |")
+            lines.append(f"| fraction with confidence >= 0.5 | {m} | "
+                         + " | ".join(_f(v, 2) for v in mm["random_confident_fraction"]) + " |")
     lines += ["", "Wrist twin: joint 4 + 180 deg, joint 5 negated, joint 6 + 180 deg puts the flange and the tool "
               "exactly where the estimate has them and moves links 4-5 by 4-7 mm (mean over their surface), so the "
               "image hardly tells the two apart; the fault monitor compares the encoder with the nearer one. The "
