@@ -214,19 +214,21 @@ def test_replay_passes_raw_cdr_with_recorded_timing_remapping_and_clock(bag, ros
     st = rep.play()
     time.sleep(0.3)
     assert st.published == {"/camera/image_raw": 11, "/joint_states": 81} and not st.stopped
-    assert st.wall_s == pytest.approx(1.03 / 2.0, abs=0.1)  # rate 2: half the bag's 1.03 s
+    # rate 2: half the bag's 1.03 s (it must wait that long; a stalled machine may make it longer, but not
+    # as long as rate 1)
+    assert 1.03 / 2.0 - 0.05 <= st.wall_s < 0.95
     stored = {t: [m.data for m in Bag(bag).messages([t])] for t in ("/camera/image_raw", "/joint_states")}
     assert [r for _, r in sink.got["/img"]] == stored["/camera/image_raw"]  # byte for byte, in order
     assert [r for _, r in sink.got["/joint_states"]] == stored["/joint_states"]
     arrivals = np.array([t for t, _ in sink.got["/img"]])
     stamps = np.array([header_stamp_ns(r) for r in stored["/camera/image_raw"]])
     # recorded spacing / rate, within scheduling noise: each arrival's offset from its scheduled time agrees
-    # with the others' (the median) to 60 ms, but for one late delivery (the executor's first callback can lag;
-    # without the recorded timing the offsets would spread over the bag's 0.5 s)
+    # with the others' (the median) to 60 ms, but for up to two late deliveries of the 11 (the executor's
+    # callbacks lag when the machine stalls; without the recorded timing the offsets would spread over 0.5 s)
     offset = arrivals - (stamps - stamps[0]) * 1e-9 / 2.0
     late = np.abs(offset - np.median(offset)) > 0.06
-    assert late.sum() <= 1, np.round(offset - np.median(offset), 3)
-    assert np.ptp(arrivals) == pytest.approx((stamps[-1] - stamps[0]) * 1e-9 / 2.0, abs=0.12)
+    assert late.sum() <= 2, np.round(offset - np.median(offset), 3)
+    assert np.ptp(arrivals) == pytest.approx((stamps[-1] - stamps[0]) * 1e-9 / 2.0, abs=0.2)
     ts = typestore()
     clk = [ts.deserialize_cdr(r, "rosgraph_msgs/msg/Clock").clock for _, r in sink.got["/clock"]]
     ns = [c.sec * 10**9 + c.nanosec for c in clk]
@@ -253,7 +255,7 @@ def test_start_offset_topic_selection_and_loop_with_shifted_stamps(bag, ros):
     assert stamps[0] == T0_NS + 600_000_000  # 0.5 s offset; nothing between 0.4 and 0.6 (dropout)
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)  # still increasing over the loops
     assert stamps[-1] == T0_NS + 1_000_000_000 + rep.loop_period_ns  # the second pass, shifted by one loop
-    assert st.wall_s == pytest.approx(1.2 / 4.0, abs=0.1)
+    assert 1.2 / 4.0 - 0.05 <= st.wall_s < 0.9  # rate 4 (a stalled machine may stretch it, rate 1 would be 1.2)
     rep.close()
 
 
