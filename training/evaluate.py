@@ -326,27 +326,19 @@ def markdown(r: dict) -> str:
              "went through the runtime path (crop + resize, onnxruntime, pose estimator, optimizer)."
              + (" **Quick variant (CI): small sample, figures are not meaningful.**" if r["quick"] else ""), ""]
     lines += ["## Per-joint RMSE (deg)", "", "| set | mode | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---|" + "---:|" * 6]
+    rows = [("sweep", "sweep_rmse_deg"), ("random", "random_rmse_deg"), ("random MAE", "random_mae_deg"),
+            ("random, confidence >= 0.5", "random_rmse_confident_deg"),
+            ("random, wrist twin resolved", "random_rmse_twin_resolved_deg"),
+            ("random MAE, wrist twin resolved", "random_mae_twin_resolved_deg"),
+            ("link visibility > 90 %, wrist twin resolved", "gt90_rmse_twin_resolved_deg"),
+            ("random MAE, confidence >= 0.5, wrist twin resolved", "random_mae_twin_resolved_confident_deg"),
+            ("random median, confidence >= 0.5, wrist twin resolved", "random_median_twin_resolved_confident_deg"),
+            ("fraction with confidence >= 0.5", "random_confident_fraction")]
     for m in MODES:
         mm = r["modes"][m]
-        lines.append(f"| sweep | {m} | " + " | ".join(_f(v, 2) for v in mm["sweep_rmse_deg"]) + " |")
-        lines.append(f"| random | {m} | " + " | ".join(_f(v, 2) for v in mm["random_rmse_deg"]) + " |")
-        lines.append(f"| random MAE | {m} | " + " | ".join(_f(v, 2) for v in mm["random_mae_deg"]) + " |")
-        lines.append(f"| random, confidence >= 0.5 | {m} | "
-                     + " | ".join(_f(v, 2) for v in mm["random_rmse_confident_deg"]) + " |")
-        if "random_rmse_twin_resolved_deg" in mm:
-            lines.append(f"| random, wrist twin resolved | {m} | "
-                         + " | ".join(_f(v, 2) for v in mm["random_rmse_twin_resolved_deg"]) + " |")
-            lines.append(f"| random MAE, wrist twin resolved | {m} | "
-                         + " | ".join(_f(v, 2) for v in mm["random_mae_twin_resolved_deg"]) + " |")
-            lines.append(f"| link visibility > 90 %, wrist twin resolved | {m} | "
-                         + " | ".join(_f(v, 2) for v in mm["gt90_rmse_twin_resolved_deg"]) + " |")
-        if "random_mae_twin_resolved_confident_deg" in mm:
-            lines.append(f"| random MAE, confidence >= 0.5, wrist twin resolved | {m} | "
-                         + " | ".join(_f(v, 2) for v in mm["random_mae_twin_resolved_confident_deg"]) + " |")
-            lines.append(f"| random median, confidence >= 0.5, wrist twin resolved | {m} | "
-                         + " | ".join(_f(v, 2) for v in mm["random_median_twin_resolved_confident_deg"]) + " |")
-            lines.append(f"| fraction with confidence >= 0.5 | {m} | "
-                         + " | ".join(_f(v, 2) for v in mm["random_confident_fraction"]) + " |")
+        for label, key in rows:
+            if key in mm:  # older reports lack the twin rows
+                lines.append(f"| {label} | {m} | " + " | ".join(_f(v, 2) for v in mm[key]) + " |")
     lines += ["", "Wrist twin: joint 4 + 180 deg, joint 5 negated, joint 6 + 180 deg puts the flange and the tool "
               "exactly where the estimate has them and moves links 4-5 by 4-7 mm (mean over their surface), so the "
               "image hardly tells the two apart; the fault monitor compares the encoder with the nearer one. The "
