@@ -153,11 +153,11 @@ class Estimator:
         clouds = self.runtime.run(x)[0]  # (n, m, 3) in the viewpoint frames
         t2 = time.perf_counter()
         P = self.fitter.average_views(clouds, self._T_V)
-        t_fovea = time.perf_counter()
+        t_f = time.perf_counter()
         fovea = getattr(self.runtime, "fovea", None)  # a runtime without a second stage (or a test double)
         if fovea is not None:
             P = fovea.refine([image_rgb], P[None])[0][0]
-        t_fovea = time.perf_counter() - t_fovea
+        t_fovea = time.perf_counter() - t_f
         mask = np.isfinite(P).all(axis=1)
         q_ref = self._q_prev if (self.track and self._q_prev is not None) else None
         res = self.fitter.fit(P, mask=None if mask.all() else mask, q_ref=q_ref)

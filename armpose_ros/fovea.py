@@ -44,6 +44,15 @@ class FoveaSpec:
         if self.size < 8 or self.half_width_m <= 0 or not self.links:
             raise ValueError(f"bad fovea spec: size {self.size}, half_width_m {self.half_width_m}, links {self.links}")
 
+    @property
+    def centre(self) -> float:
+        """The principal point's coordinate (both axes), px."""
+        return (self.size - 1) / 2
+
+    def focal(self, z0):
+        """Focal length (px) of the fovea anchored at distance ``z0`` (m, scalar or array): +-half_width_m there."""
+        return self.size / 2 * z0 / self.half_width_m
+
     def to_dict(self) -> dict:
         return {"size": self.size, "half_width_m": self.half_width_m, "links": list(self.links)}
 
@@ -78,8 +87,7 @@ class FoveaView:
         if a.shape != (3,) or not np.all(np.isfinite(a)) or a[2] <= 0.05:
             raise ValueError(f"fovea anchor must be a finite point in front of the camera, got {a.tolist()}")
         z0 = float(np.linalg.norm(a))
-        f = spec.size / 2 * z0 / spec.half_width_m
-        c = (spec.size - 1) / 2
+        f, c = spec.focal(z0), spec.centre
         return FoveaView(fovea_rotation(a), z0, np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]]))
 
     def project(self, X_cam) -> tuple[np.ndarray, np.ndarray]:

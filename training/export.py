@@ -1,6 +1,7 @@
 """Export a trained perspective generator to ONNX with its metadata JSON beside it."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -50,8 +51,8 @@ def export_fovea(net, metadata: ModelMetadata, spec, keypoint_index, out_dir, op
     if tuple(net.output_shape) != (len(idx), 3):
         raise ValueError(f"fovea network output {tuple(net.output_shape)} does not match its {len(idx)} keypoints")
     fovea = FoveaModel(f"{metadata.name}_fovea.onnx", spec, idx)
+    replace(metadata, fovea=fovea)  # checks that the keypoints exist and lie on the fovea's links
     metadata.fovea = fovea
-    metadata.__post_init__()  # the keypoints must exist and lie on the fovea's links
     net = net.eval().float().to(memory_format=torch.contiguous_format)
     x = torch.zeros(1, 3, spec.size, spec.size)
     path = out_dir / fovea.file

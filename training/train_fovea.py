@@ -54,7 +54,7 @@ def fovea_points(info: dict, keypoints_path: Path | None):
     _cfg, model, _T_V, P_initial, labels = setup_targets({"image_size": info["image"]["width"], **info},
                                                          keypoints_path)
     fv = info["config"]["fovea"]
-    spec = FoveaSpec(int(fv["size"]), float(fv["half_width_m"]), tuple(fv["links"]))
+    spec = FoveaSpec.from_dict(fv)
     sel = np.flatnonzero(np.isin(labels, [model.link_index[n] for n in spec.links]))
     return spec, model, sel, P_initial[sel], labels[sel]
 
@@ -64,12 +64,12 @@ def fovea_targets(model, P_initial, labels, q, R, z0, camera: CameraModel, spec:
     centroid, through the calibrated camera (see :mod:`armpose_ros.fovea`)."""
     out = np.empty((len(q), len(P_initial), 3), np.float32)
     T = camera.T_camera_base
-    c = (spec.size - 1) / 2
+    c = spec.centre
     for i in range(0, len(q), chunk):
         P = model.pose_points(q[i:i + chunk], P_initial, labels)  # (b, m, 3) base
         X = P @ T[:3, :3].T + T[:3, 3]
         Xf = np.einsum("bji,bmj->bmi", R[i:i + chunk].astype(np.float64), X)  # R^T X
-        f = spec.size / 2 * z0[i:i + chunk, None].astype(np.float64) / spec.half_width_m
+        f = spec.focal(z0[i:i + chunk, None].astype(np.float64))
         out[i:i + chunk, :, 0] = f * Xf[..., 0] / Xf[..., 2] + c
         out[i:i + chunk, :, 1] = f * Xf[..., 1] / Xf[..., 2] + c
         # depth relative to the keypoints' own centroid: the network reads the wrist's shape, not the anchor's
@@ -80,8 +80,7 @@ def fovea_targets(model, P_initial, labels, q, R, z0, camera: CameraModel, spec:
 
 def lift_torch(uvdz: torch.Tensor, R: torch.Tensor, z0: torch.Tensor, spec: FoveaSpec) -> torch.Tensor:
     """(B, m, 3) fovea pixels + dz -> camera-frame points (B, m, 3): :meth:`FoveaView.lift`, batched."""
-    c = (spec.size - 1) / 2
-    f = spec.size / 2 * z0[:, None] / spec.half_width_m
+    c, f = spec.centre, spec.focal(z0[:, None])
     z = z0[:, None] + uvdz[..., 2]
     Xf = torch.stack(((uvdz[..., 0] - c) / f * z, (uvdz[..., 1] - c) / f * z, z), -1)
     return Xf @ R.transpose(1, 2)
