@@ -28,19 +28,26 @@ def test_shipped_model_files():
 
 
 def test_quick_evaluation_through_the_runtime_path(tmp_path):
-    """A few fresh renders (never seen in training) through crop, ONNX and fitting: joints 1-3 roughly right."""
+    """A few fresh renders (never seen in training) through crop, ONNX and fitting: joints 1-3 roughly right.
+
+    Medians, not RMSE: a sound model's rare half turns of joint 1 would decide an RMSE over a few dozen
+    images (and a 40 deg sweep has 5-9 images a joint), while a broken model, crop or normalization puts the
+    typical error at tens of degrees (a uniform guess: 45 or more)."""
     from training.evaluate import evaluate
 
-    r = evaluate(MODEL, tmp_path, n_random=12, sweep_step=40.0, quick=False, seed=7_777_777, progress=False)
+    r = evaluate(MODEL, tmp_path, n_random=24, sweep_step=40.0, quick=False, seed=7_777_777, progress=False)
     assert (tmp_path / "evaluation.md").is_file() and (tmp_path / "fig9_sweep.png").is_file()
-    rmse = r["modes"]["refine"]["sweep_rmse_deg"]
-    assert max(rmse[:3]) < 15.0, rmse  # a broken model, crop or normalization gives tens of degrees
+    m = r["modes"]["refine"]
+    assert max(m["random_median_deg"][:3]) < 15.0, m["random_median_deg"]
+    assert max(m["sweep_median_deg"][:3]) < 15.0, m["sweep_median_deg"]
 
 
 def test_mismatched_model_files_fail_clearly(tmp_path):
     onnx = tmp_path / "m.onnx"
     shutil.copy(MODEL, onnx)
     d = json.loads(MODEL.with_suffix(".json").read_text())
+    if d.get("fovea"):  # the second stage's file travels with the model
+        shutil.copy(MODEL.parent / d["fovea"]["file"], tmp_path / d["fovea"]["file"])
     # metadata for another robot
     other = json.loads(json.dumps(d))
     other["robot"]["joints"][0]["name"] = "shoulder_pan_joint"
@@ -53,6 +60,7 @@ def test_mismatched_model_files_fail_clearly(tmp_path):
     fewer["keypoints"]["link"] = fewer["keypoints"]["link"][:-5]
     fewer["keypoints"].pop("source_index", None)
     fewer["onnx"]["output_shape"][1] -= 5
+    fewer.pop("fovea", None)  # the first stage's shape is what this checks
     onnx.with_suffix(".json").write_text(json.dumps(fewer))
     with pytest.raises((ModelError, ValueError), match="output shape"):
         Estimator.load(onnx)

@@ -122,6 +122,7 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     e_tw = twin_resolved_errors(md.robot, raw["rand_q_refine"], raw["rand_q_true"])
     e = angle_errors(raw["rand_q_refine"], raw["rand_q_true"])
     assert np.allclose(e_tw.mean(0), tw) and np.all(e_tw[:, 3:].max(1) <= e[:, 3:].max(1) + 1e-9)
+    assert np.allclose(np.median(e, 0), m["random_median_deg"])
     assert "wrist twin resolved" in (tmp_path / "eval" / "evaluation.md").read_text()
     # the node's loader says what is wrong when the fovea's file is missing
     from armpose_ros.estimator import Estimator, ModelError

@@ -264,10 +264,12 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             "random_median_twin_resolved_confident_deg": [float(np.median(e_tw[conf[:, j], j]))
                                                           if conf[:, j].any() else None for j in range(6)],
             "sweep_rmse_deg": sweep_rmse,
+            "sweep_median_deg": [float(np.median(e_sw[j_sweep == j, j])) for j in range(6)],
             "random_rmse_confident_deg": confident,
             "random_confident_fraction": conf.mean(0).tolist(),
             "random_rmse_deg": np.sqrt((e_rd ** 2).mean(0)).tolist(),
             "random_mae_deg": e_rd.mean(0).tolist(),
+            "random_median_deg": np.median(e_rd, 0).tolist(),
             "table_II": table,
             **add_metrics(md.robot, kp.P_initial, kp.labels, rand["q"][m], rand["q_true"]),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
@@ -327,6 +329,7 @@ def markdown(r: dict) -> str:
              + (" **Quick variant (CI): small sample, figures are not meaningful.**" if r["quick"] else ""), ""]
     lines += ["## Per-joint RMSE (deg)", "", "| set | mode | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---|" + "---:|" * 6]
     rows = [("sweep", "sweep_rmse_deg"), ("random", "random_rmse_deg"), ("random MAE", "random_mae_deg"),
+            ("random median", "random_median_deg"), ("sweep median", "sweep_median_deg"),
             ("random, confidence >= 0.5", "random_rmse_confident_deg"),
             ("random, wrist twin resolved", "random_rmse_twin_resolved_deg"),
             ("random MAE, wrist twin resolved", "random_mae_twin_resolved_deg"),
