@@ -1,8 +1,9 @@
 """Latency of the estimator node: per stage and end to end, under a sustained 30 Hz camera.
 
 A publisher process sends 640x480 rgb8 images at ``--rate`` Hz (stamp = the wall clock at
-publish) and joint states at 100 Hz; this process runs the real ``EstimatorNode`` with the
-given model and records every processed frame.  Reported, p50 and p99 in ms:
+publish; by default 16 renders of the arm at random poses with the training randomization, so
+that the clouds and the fit behave as on real frames) and joint states at 100 Hz; this process
+runs the real ``EstimatorNode`` with the given model and records every processed frame.  Reported, p50 and p99 in ms:
 
 * per stage, measured inside the node: decode, preprocess, onnx, fovea (the wrist's second
   stage: sampling, its network, lifting; 0 for a model without one), fit (the whole
@@ -45,13 +46,42 @@ TARGET_P50_MS, TARGET_P99_MS = 20.0, 40.0
 JOINTS = [f"joint_a{i}" for i in range(1, 7)]
 
 
-def load_images(pattern: str | None, n: int = 8) -> list[np.ndarray]:
+RENDERED_CACHE = ROOT / "data" / "bench" / "node_latency"
+RENDER_SEED = 2_000_003  # disjoint from the training seeds and the evaluation's
+
+
+def render_images(n: int = 16) -> list[np.ndarray]:
+    """``n`` fresh 640x480 renders of the arm at random valid poses, with the training randomization
+    (cached as PNG under data/bench/): the clouds and the fit then behave as on real frames, which
+    noise images do not give."""
     import cv2
 
-    if pattern:
-        files = sorted(glob.glob(pattern))
+    files = sorted(RENDERED_CACHE.glob("render_*.png"))
+    if len(files) < n:
+        from training.evaluate import TestRenderer
+
+        RENDERED_CACHE.mkdir(parents=True, exist_ok=True)
+        r = TestRenderer("gripper", RENDER_SEED)
+        try:
+            for i in range(n):
+                bgr = cv2.cvtColor(r.make(i)["image"], cv2.COLOR_RGB2BGR)
+                cv2.imwrite(str(RENDERED_CACHE / f"render_{i:03d}.png"), bgr)
+        finally:
+            r.close()
+        files = sorted(RENDERED_CACHE.glob("render_*.png"))
+    return [cv2.cvtColor(cv2.imread(str(f), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in files[:n]]
+
+
+def load_images(spec: str | None, n: int = 8) -> list[np.ndarray]:
+    """``rendered`` (the default): renders of the arm; ``noise``: synthetic noise; else a glob of 640x480 images."""
+    import cv2
+
+    if spec in (None, "rendered"):
+        return render_images()
+    if spec != "noise":
+        files = sorted(glob.glob(spec))
         if not files:
-            sys.exit(f"no images match {pattern}")
+            sys.exit(f"no images match {spec}")
         out = []
         for f in files[:64]:
             img = cv2.imread(f, cv2.IMREAD_COLOR)
@@ -153,6 +183,7 @@ def run(args) -> dict:
 
     from armpose_ros.ros.estimator_node import EstimatorNode
 
+    images = load_images(args.images)  # renders (and caches) them before the publisher reads them
     records, lock = [], threading.Lock()
 
     def hook(rec):
@@ -180,7 +211,7 @@ def run(args) -> dict:
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
     cmd = [sys.executable, __file__, "--publisher", "--frames", str(args.frames), "--warmup", str(args.warmup),
-           "--rate", str(args.rate)] + (["--images", args.images] if args.images else [])
+           "--rate", str(args.rate), "--images", args.images]
     t_start = time.monotonic()
     pub = subprocess.run(cmd, env=os.environ.copy(), timeout=args.frames / args.rate * 4 + 120)
     duration = time.monotonic() - t_start
@@ -216,7 +247,7 @@ def run(args) -> dict:
     # 100 frames of drift (load noise on a shared machine) and keep the tail within three periods
     period_ms = 1000.0 / args.rate
     no_backlog = bool(slope < period_ms and pct(e2e[-third:], 99) < 3 * period_ms)
-    split = offline_fit_split(Path(args.model), load_images(args.images), args.threads, args.fit_mode)
+    split = offline_fit_split(Path(args.model), images, args.threads, args.fit_mode)
     sent = args.frames + args.warmup
     result = {
         "benchmark": "node_latency",
@@ -226,7 +257,7 @@ def run(args) -> dict:
                     "processor": platform.processor() or platform.machine()},
         "settings": {"frames": args.frames, "warmup": args.warmup, "rate_hz": args.rate, "threads": args.threads,
                      "fit_mode": args.fit_mode, "image": "640x480 rgb8", "image_qos": args.reliability,
-                     "images": args.images or "synthetic noise", "debug_subscriber": args.debug_subscriber},
+                     "images": args.images, "debug_subscriber": args.debug_subscriber},
         "stages_ms": stages,
         "fit_split_ms": split,
         "node_latency_ms": {"p50": pct(inside, 50), "p99": pct(inside, 99)},
@@ -303,7 +334,9 @@ def main(argv=None) -> None:
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
     ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
                     help="the node's image subscription QoS (its image_reliability parameter)")
-    ap.add_argument("--images", default=None, help="glob of 640x480 images to cycle (default: synthetic)")
+    ap.add_argument("--images", default="rendered",
+                    help="rendered (default: 16 renders of the arm, cached under data/bench/), noise, or a glob of "
+                         "640x480 images to cycle")
     ap.add_argument("--debug-subscriber", action="store_true", help="also subscribe ~/debug_image and ~/points")
     ap.add_argument("--out", default=None, help="output folder (default benchmarks/results, shipped model only)")
     ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
