@@ -3,7 +3,8 @@
 A publisher process sends 640x480 rgb8 images at ``--rate`` Hz (stamp = the wall clock at
 publish; by default 16 renders of the arm at random poses with the training randomization, so
 that the clouds and the fit behave as on real frames) and joint states at 100 Hz; this process
-runs the real ``EstimatorNode`` with the given model and records every processed frame.  Reported, p50 and p99 in ms:
+runs the real ``EstimatorNode`` with the given model and records every processed frame.
+Reported, p50 and p99 in ms:
 
 * per stage, measured inside the node: decode, preprocess, onnx, fovea (the wrist's second
   stage: sampling, its network, lifting; 0 for a model without one), fit (the whole
