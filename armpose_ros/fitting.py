@@ -70,7 +70,11 @@ Pipeline of :meth:`PoseFitter.fit` for one camera frame:
    perpendicular to the axis) and the coupling between joints; the confidence is
    ``erf(angle_tolerance / (sqrt(2) sigma_q))`` (the probability, under that Gaussian, that
    the error is below the tolerance) times ``min(1, n_eff / min_support)`` where ``n_eff``
-   is the robust weight of the points on the links the joint moves.  Missing points give no
+   is the robust weight of the points on the links the joint moves.  That covariance assumes
+   independent point errors; a network's errors are correlated within an image, so its
+   ``sigma_q`` comes out several times too small.  ``sigma_scale`` (per joint, measured on
+   fresh images by ``training.calibrate`` and shipped in the model metadata) corrects it, so
+   that the confidence is a probability that holds on the model's own errors.  Missing points give no
    information, corrupted ones get tiny weights, so either way the confidence of the joints
    they decide falls towards 0 while the other joints keep theirs: the fault monitor can
    tell "the encoder is wrong" (a confident angle far from the encoder) from "I cannot see
@@ -170,6 +174,8 @@ class PoseFitter:
       refine_max_nfev, refine_tol: cap on the refinement's evaluations, its x/f/g tolerances.
       sigma_floor: lower bound (m) of the residual scale used for the confidence.
       angle_tolerance: the confidence is P(|error| < angle_tolerance); a scalar or (dof,).
+      sigma_scale: factor on ``sigma_q`` (scalar or (dof,), > 0): the calibration of the model that
+        predicts the clouds (1: independent point errors, as the covariance assumes).
       min_support: robust point count below which the confidence is scaled down.
       allow_unobserved: return joints with too few points at q_ref with confidence 0, not raise.
       residual_metric: (3, 3) matrix A; the refinement minimizes |A (posed - predicted)| instead of the
@@ -185,7 +191,7 @@ class PoseFitter:
                  reestimate_sweeps: int = 1, final_sweeps: int = 6, max_iterations: int = 50, min_keep: int = 3,
                  min_points: int = 3, refine_scale: float = 0.02, refine_max_nfev: int = 20, refine_tol: float = 1e-6,
                  sigma_floor: float = 0.001, angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE, min_support: float = 5.0,
-                 allow_unobserved: bool = False, downstream: bool = True, residual_metric=None):
+                 allow_unobserved: bool = False, downstream: bool = True, residual_metric=None, sigma_scale=1.0):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if not 0.0 < drop_ratio <= 1.0:
@@ -211,6 +217,12 @@ class PoseFitter:
         self.refine_tol = float(refine_tol)
         self.sigma_floor = float(sigma_floor)
         self.angle_tolerance = np.broadcast_to(np.asarray(angle_tolerance, dtype=float), (model.dof,)).copy()
+        try:
+            self.sigma_scale = np.broadcast_to(np.asarray(sigma_scale, dtype=float), (model.dof,)).copy()
+        except ValueError:
+            raise ValueError(f"sigma_scale must be a scalar or {model.dof} values, got {sigma_scale!r}") from None
+        if not (np.all(np.isfinite(self.sigma_scale)) and np.all(self.sigma_scale > 0)):
+            raise ValueError(f"sigma_scale must be positive and finite, got {sigma_scale!r}")
         self.min_support = float(min_support)
         self.allow_unobserved = bool(allow_unobserved)
         self.downstream = bool(downstream)
@@ -690,7 +702,7 @@ class PoseFitter:
         Hm = J.T @ J
         eps = 1e-12 + 1e-10 * np.trace(Hm)
         cov = sigma ** 2 * np.linalg.inv(Hm + eps * np.eye(self.dof))
-        sigma_q = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        sigma_q = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * self.sigma_scale
         n_eff = np.concatenate([np.cumsum(w[::-1])[::-1], [0.0]])[self._start[:self.dof]]
         conf = erf(self.angle_tolerance / (math.sqrt(2.0) * np.maximum(sigma_q, 1e-300)))
         conf = conf * np.minimum(1.0, n_eff / self.min_support)

@@ -3,7 +3,8 @@
 It carries everything the node needs besides the network: the robot's
 kinematic chain, the tool, the viewpoints, the camera the model was trained
 for, how an image becomes the network input (crop, size, normalization), and
-the selected keypoints ``P_initial`` in the home pose with their link labels.
+the selected keypoints ``P_initial`` in the home pose with their link labels; optionally the
+second stage (the wrist fovea) and the fit's calibration on the model's own errors.
 """
 from __future__ import annotations
 
@@ -83,6 +84,35 @@ class FoveaModel:
                           d.get("input", "fovea"), d.get("output", "uvdz"))
 
 
+@dataclass(frozen=True)
+class FitCalibration:
+    """Per fit mode, the factor per joint on the fitter's ``sigma_q`` that makes it match the model's errors
+    on fresh images (``training.calibrate``): the Gauss-Newton covariance assumes independent point errors,
+    a network's are correlated within an image.  ``images`` and ``seed``: the renders it was measured on."""
+
+    sigma_scale: dict[str, tuple[float, ...]]
+    images: int
+    seed: int
+
+    def check(self, dof: int) -> None:
+        for mode, v in self.sigma_scale.items():
+            a = np.asarray(v, dtype=float)
+            if a.shape != (dof,) or not (np.all(np.isfinite(a)) and np.all(a > 0)):
+                raise ValueError(f"calibration sigma_scale[{mode!r}] must be {dof} positive numbers, got {list(v)}")
+
+    def to_dict(self) -> dict:
+        return {"sigma_scale": {m: [float(x) for x in v] for m, v in self.sigma_scale.items()},
+                "images": self.images, "seed": self.seed}
+
+    @staticmethod
+    def from_dict(d: dict) -> FitCalibration:
+        try:
+            return FitCalibration({str(m): tuple(float(x) for x in v) for m, v in d["sigma_scale"].items()},
+                                  int(d["images"]), int(d["seed"]))
+        except (KeyError, TypeError, AttributeError, ValueError) as e:
+            raise ValueError(f"calibration unreadable ({type(e).__name__}: {e})") from e
+
+
 @dataclass
 class ModelMetadata:
     name: str
@@ -97,9 +127,12 @@ class ModelMetadata:
     output_name: str = "clouds"
     extra: dict = field(default_factory=dict)
     fovea: FoveaModel | None = None
+    calibration: FitCalibration | None = None
 
     def __post_init__(self):
         L = len(self.robot.links)
+        if self.calibration is not None:
+            self.calibration.check(self.robot.dof)
         if self.fovea is not None:
             idx = np.asarray(self.fovea.keypoint_index, dtype=int)
             if len(idx) == 0 or idx.min() < 0 or idx.max() >= len(self.keypoints) or len(set(idx.tolist())) != len(idx):
@@ -137,6 +170,7 @@ class ModelMetadata:
             "camera": self.camera.to_dict(), "input": self.input.to_dict(),
             "keypoints": kp, "extra": self.extra,
             **({"fovea": self.fovea.to_dict()} if self.fovea is not None else {}),
+            **({"calibration": self.calibration.to_dict()} if self.calibration is not None else {}),
         }
 
     @staticmethod
@@ -155,7 +189,8 @@ class ModelMetadata:
                 Keypoints(np.asarray(kp["P_initial"], dtype=float), np.asarray(labels, dtype=int),
                           None if "source_index" not in kp else np.asarray(kp["source_index"])),
                 d["onnx"].get("file", ""), d["onnx"].get("input", "image"), d["onnx"].get("output", "clouds"),
-                d.get("extra", {}), FoveaModel.from_dict(d["fovea"]) if d.get("fovea") else None)
+                d.get("extra", {}), FoveaModel.from_dict(d["fovea"]) if d.get("fovea") else None,
+                FitCalibration.from_dict(d["calibration"]) if d.get("calibration") else None)
         except KeyError as e:
             raise ValueError(f"{source}: missing key {e}") from e
         declared = tuple(d["onnx"].get("output_shape", md.output_shape))

@@ -107,6 +107,20 @@ def test_model_metadata_missing_or_corrupt(tiny_model, tmp_path):
         Estimator.load(onnx)
 
 
+def test_the_model_calibration_reaches_the_fitter(tiny_model, tmp_path):
+    onnx = _copy_model(tiny_model, tmp_path)
+    assert np.all(Estimator.load(onnx).fitter.sigma_scale == 1.0)  # none shipped: the covariance as it is
+    d = json.loads(onnx.with_suffix(".json").read_text())
+    d["calibration"] = {"sigma_scale": {"refine": [8, 7, 6, 5, 4, 3], "paper": [2] * 6}, "images": 10, "seed": 1}
+    onnx.with_suffix(".json").write_text(json.dumps(d))
+    assert Estimator.load(onnx).fitter.sigma_scale.tolist() == [8, 7, 6, 5, 4, 3]
+    assert Estimator.load(onnx, fit_mode="paper").fitter.sigma_scale.tolist() == [2] * 6
+    d["calibration"]["sigma_scale"]["refine"] = [8, 7]
+    onnx.with_suffix(".json").write_text(json.dumps(d))
+    with pytest.raises(ModelError, match="sigma_scale"):
+        Estimator.load(onnx)
+
+
 def test_model_for_another_robot(tiny_model, tmp_path):
     onnx = _copy_model(tiny_model, tmp_path)
     with pytest.raises(ModelError, match="for another robot"):

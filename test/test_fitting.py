@@ -209,6 +209,28 @@ def test_bare_flange_joint_6_is_less_confident(rng):
     assert conf["none"][:3].min() > 0.9 and conf["gripper"][:3].min() > 0.9
 
 
+def test_sigma_scale_widens_sigma_q_and_lowers_the_confidence(kp, rng):
+    """The calibration factor multiplies sigma_q per joint and the confidence follows: the same fit, less sure."""
+    from scipy.special import erf
+
+    _tool, m, P0, lab = kp
+    P = m.pose_points(poses(m, 1, rng)[0], P0, lab) + rng.normal(scale=0.005, size=P0.shape)
+    base = PoseFitter(m, P0, lab).fit(P)
+    scale = np.array([8.0, 8.0, 6.0, 1.0, 1.0, 1.0])
+    cal = PoseFitter(m, P0, lab, sigma_scale=scale).fit(P)
+    np.testing.assert_allclose(cal.q, base.q)
+    np.testing.assert_allclose(cal.sigma_q, base.sigma_q * scale, rtol=1e-9)
+    np.testing.assert_allclose(cal.confidence[3:], base.confidence[3:])
+    assert np.all(cal.confidence[:3] < base.confidence[:3])
+    # the confidence is the Gaussian probability of |error| < tolerance under the scaled sigma (support aside)
+    tol = PoseFitter(m, P0, lab).angle_tolerance
+    expect = erf(tol / (np.sqrt(2) * cal.sigma_q))
+    assert np.all(cal.confidence <= expect + 1e-12)
+    for bad in (0.0, -1.0, np.nan, [1.0, 2.0]):
+        with pytest.raises(ValueError, match="sigma_scale"):
+            PoseFitter(m, P0, lab, sigma_scale=bad)
+
+
 def test_invalid_input_is_a_clear_error(kp):
     _tool, m, P0, lab = kp
     f = PoseFitter(m, P0, lab)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from armpose_ros.camera import CameraModel
-from armpose_ros.metadata import InputSpec, Keypoints, ModelMetadata
+from armpose_ros.metadata import FitCalibration, InputSpec, Keypoints, ModelMetadata
 from armpose_ros.paths import data_file
 from armpose_ros.tool import get_tool
 from armpose_ros.viewpoints import default_viewpoints
@@ -48,6 +48,27 @@ def test_bad_metadata(metadata, tmp_path):
         ModelMetadata.load(p)
     with pytest.raises(FileNotFoundError):
         ModelMetadata.load(tmp_path / "none.json")
+
+
+def test_calibration_roundtrip_and_checks(metadata, tmp_path):
+    from dataclasses import replace
+
+    cal = FitCalibration({"refine": (8.1, 7.9, 6.0, 5.5, 4.0, 2.5), "paper": (9.0,) * 6}, images=500, seed=3)
+    md = replace(metadata, calibration=cal)
+    p = tmp_path / "m.json"
+    md.save(p)
+    assert ModelMetadata.load(p).calibration == cal
+    assert ModelMetadata.load(p).keypoints.P_initial.shape == metadata.keypoints.P_initial.shape
+    assert "calibration" not in metadata.to_dict()  # optional: a model without one loads as before
+    for bad, msg in (({"sigma_scale": {"refine": [1.0] * 5}, "images": 1, "seed": 0}, "must be 6 positive"),
+                     ({"sigma_scale": {"refine": [1.0] * 5 + [0.0]}, "images": 1, "seed": 0}, "must be 6 positive"),
+                     ({"sigma_scale": [1.0] * 6, "images": 1, "seed": 0}, "calibration unreadable"),
+                     ({"images": 1, "seed": 0}, "calibration unreadable")):
+        d = md.to_dict()
+        d["calibration"] = bad
+        p.write_text(json.dumps(d))
+        with pytest.raises(ValueError, match=msg):
+            ModelMetadata.load(p)
 
 
 def test_unknown_tool():

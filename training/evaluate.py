@@ -62,6 +62,17 @@ class TestRenderer:
         self.gen.close()
 
 
+def make_fitters(md, calibrated: bool = True) -> dict[str, PoseFitter]:
+    """The evaluated fit modes for a model, with its calibration (``training.calibrate``) unless told not."""
+    from armpose_ros.fitting import camera_depth_metric
+
+    kp = md.keypoints
+    metric = {"refine_depth": camera_depth_metric(md.camera.T_base_camera, DEPTH_WEIGHT)}
+    cal = md.calibration.sigma_scale if (calibrated and md.calibration is not None) else {}
+    return {m: PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode=m.split("_")[0], allow_unobserved=True,
+                          residual_metric=metric.get(m), sigma_scale=cal.get(m, 1.0)) for m in MODES}
+
+
 def sweep_poses(model, rng, step_deg: float = 1.0, checker=None) -> tuple[np.ndarray, np.ndarray]:
     """For each joint: its range in ``step_deg`` steps, the other joints random (valid poses)."""
     qs, joint = [], []
@@ -85,6 +96,7 @@ def run_set(runtime, fitters, renderer, indices, qs=None, batch: int = 16, progr
     dof = fitters["paper"].model.dof
     out = {"q_true": np.zeros((n, dof)), "visibility": np.zeros((n, 7)),
            "q": {m: np.zeros((n, dof)) for m in fitters}, "confidence": {m: np.zeros((n, dof)) for m in fitters},
+           "sigma_q": {m: np.zeros((n, dof)) for m in fitters},
            "t": {"render": [], "preprocess": [], "onnx": [], "fovea": [], **{f"fit_{m}": [] for m in fitters}}}
     q_prev = {m: None for m in fitters}
     bar = tqdm(total=n, desc="evaluating", disable=not progress, mininterval=5)
@@ -114,7 +126,7 @@ def run_set(runtime, fitters, renderer, indices, qs=None, batch: int = 16, progr
                 t = time.perf_counter()
                 r = f.fit(P[k], q_ref=None)
                 out["t"][f"fit_{m}"].append(time.perf_counter() - t)
-                out["q"][m][i], out["confidence"][m][i] = r.q, r.confidence
+                out["q"][m][i], out["confidence"][m][i], out["sigma_q"][m][i] = r.q, r.confidence, r.sigma_q
                 q_prev[m] = r.q
         bar.update(len(xs))
     bar.close()
@@ -213,11 +225,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     runtime = PerspectiveGeneratorRuntime(model_path, threads=2)
     md = runtime.metadata
     kp = md.keypoints
-    from armpose_ros.fitting import camera_depth_metric
-
-    metric = {"refine_depth": camera_depth_metric(md.camera.T_base_camera, DEPTH_WEIGHT)}
-    fitters = {m: PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode=m.split("_")[0], allow_unobserved=True,
-                             residual_metric=metric.get(m)) for m in MODES}
+    fitters = make_fitters(md)
     tool = md.tool.name
     renderer = TestRenderer(tool, seed)
     checker = PoseChecker(tool)
@@ -267,6 +275,12 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             "sweep_median_deg": [float(np.median(e_sw[j_sweep == j, j])) for j in range(6)],
             "random_rmse_confident_deg": confident,
             "random_confident_fraction": conf.mean(0).tolist(),
+            # calibration check: the confidence claims P(|error| < tolerance); a calibrated sigma_q gives
+            # median |error| / sigma_q = 0.674 (Gaussian) and a mean confidence near the fraction within tolerance
+            "sigma_scale": fitters[m].sigma_scale.tolist(),
+            "error_over_sigma_median": np.median(e_tw / np.degrees(np.maximum(rand["sigma_q"][m], 1e-12)), 0).tolist(),
+            "confidence_mean": rand["confidence"][m].mean(0).tolist(),
+            "within_tolerance_fraction": (e_tw < np.degrees(fitters[m].angle_tolerance)).mean(0).tolist(),
             "random_rmse_deg": np.sqrt((e_rd ** 2).mean(0)).tolist(),
             "random_mae_deg": e_rd.mean(0).tolist(),
             "random_median_deg": np.median(e_rd, 0).tolist(),
@@ -336,7 +350,11 @@ def markdown(r: dict) -> str:
             ("link visibility > 90 %, wrist twin resolved", "gt90_rmse_twin_resolved_deg"),
             ("random MAE, confidence >= 0.5, wrist twin resolved", "random_mae_twin_resolved_confident_deg"),
             ("random median, confidence >= 0.5, wrist twin resolved", "random_median_twin_resolved_confident_deg"),
-            ("fraction with confidence >= 0.5", "random_confident_fraction")]
+            ("fraction with confidence >= 0.5", "random_confident_fraction"),
+            ("sigma_q scale (the model's calibration)", "sigma_scale"),
+            ("median abs error / sigma_q (0.67 when calibrated)", "error_over_sigma_median"),
+            ("mean confidence", "confidence_mean"),
+            ("fraction within the confidence's tolerance (2 deg), twin resolved", "within_tolerance_fraction")]
     for m in MODES:
         mm = r["modes"][m]
         for label, key in rows:

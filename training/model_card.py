@@ -70,6 +70,16 @@ def onnx_weights(model: Path) -> int:
     return int(sum(np.prod(t.dims) for t in onnx.load(str(model)).graph.initializer))
 
 
+def calibration_lines(md: ModelMetadata) -> list[str]:
+    c = md.calibration
+    if c is None:
+        return ["- Confidence: not calibrated (the fit's covariance as it is, which assumes independent point "
+                "errors and overstates the confidence of a network's correlated ones)."]
+    return [f"- Confidence calibrated on {c.images} fresh renders (seed {c.seed}, `python -m training.calibrate`): "
+            "the fit's sigma_q times " + ", ".join(f"{v:.2f}" for v in c.sigma_scale.get("refine", ()))
+            + " (joints 1-6, refine mode)."]
+
+
 def card(model: Path, run: Path | None, evaluation: Path) -> str:
     md = ModelMetadata.load(model.with_suffix(".json"))
     tr = md.extra.get("training", {})
@@ -116,7 +126,8 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
         f"- Training time: {tr.get('train_seconds', 0) / 60:.1f} min ({len(rows)} epochs)"
         + (f"; final validation mean point error {float(rows[-1]['val_error_mm']):.1f} mm." if rows else "."),
         *fovea_training(tr.get("fovea")),
-        f"- Code version: {tr.get('code_version', {})}", "",
+        f"- Code version: {tr.get('code_version', {})}",
+        *calibration_lines(md), "",
         "## Measured accuracy (`reports/evaluation.md`)", "",
         f"Fresh 640x480 renders from evaluation seeds, through the runtime path; {ev['n_sweep']} sweep images and "
         f"{ev['n_random']} random images.", "",

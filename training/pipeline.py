@@ -9,6 +9,7 @@ perspective generator for a fixed wall-time budget (``training.train``), export 
 metadata (``training.export``) into ``--model-dir``; then the wrist fovea's second stage
 (:mod:`armpose_ros.fovea`): render its data (``fovea.enabled``), train it for its own budget
 (``training.train_fovea``) and export it beside the first (``<name>_fovea.onnx``, added to the
+metadata); then the fit's calibration on fresh images (``training.calibrate``, into the
 metadata); finally the evaluation (``training.evaluate``) into ``--report-dir``.  The keypoints
 are the committed vertex reduction (``models/keypoints_<tool>.json``, made by
 ``python -m training.reduction``).
@@ -49,6 +50,8 @@ def main(argv=None):
                    help="evaluation output (default: reports/ for the shipped model, else reports/<name>)")
     p.add_argument("--eval-random", type=int, default=6000)
     p.add_argument("--skip-eval", action="store_true")
+    p.add_argument("--calib-images", type=int, default=500,
+                   help="fresh images that calibrate the fit's confidence (training.calibrate); 0: none")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--head", default=None, choices=HEADS,
                    help="network head (default: training.network.NetConfig.head)")
@@ -115,6 +118,13 @@ def main(argv=None):
           f"training {t_train / 60:.1f} min")
     if a.fovea_count > 0:
         fovea_stage(a, md, run, name, data_seconds=t_data, train_seconds=t_train)
+    if a.calib_images > 0:  # the confidence the node publishes, measured on the model's own errors
+        from .calibrate import calibrate
+
+        t2 = time.time()
+        cal = calibrate(onnx_path, a.calib_images)
+        print(f"calibrated on {a.calib_images} fresh images in {time.time() - t2:.0f} s: sigma_q scale "
+              f"{[round(v, 2) for v in cal.sigma_scale['refine']]} (refine)")
     if not a.skip_eval:
         from .evaluate import evaluate, markdown
 
