@@ -22,8 +22,9 @@ armpose_estimator:
     encoder_history_s: 2.0
 
     # Fault thresholds per joint (a1..a6), on |wrap(estimate - encoder)| in degrees.
-    # PROVISIONAL: to be derived from the shipped model's measured per-joint error once the
-    # model evaluation exists (a few times its per-joint RMSE). Joint 6 is the hardest to see.
+    # PROVISIONAL: to be set from the shipped model's evaluation once one ships (its
+    # suggested_thresholds: WARN = the 95th percentile of the confident estimates' errors, at least
+    # a floor, ERROR = 2 x WARN). Joint 6 is the hardest to see.
     warn_threshold_deg: [3.0, 3.0, 4.0, 6.0, 6.0, 12.0]
     error_threshold_deg: [6.0, 6.0, 8.0, 12.0, 12.0, 25.0]
     persistence_s: 0.5                  # exceeded this long (image-stamp time) before a level is raised

@@ -123,6 +123,14 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     e = angle_errors(raw["rand_q_refine"], raw["rand_q_true"])
     assert np.allclose(e_tw.mean(0), tw) and np.all(e_tw[:, 3:].max(1) <= e[:, 3:].max(1) + 1e-9)
     assert np.allclose(np.median(e, 0), m["random_median_deg"])
+    th = r["suggested_thresholds"]  # WARN = the confident errors' 95th percentile (with a floor), ERROR = 2 x WARN
+    conf = raw["rand_confidence_refine"] >= 0.5
+    for j in range(6):
+        if conf[:, j].any():
+            p95 = np.percentile(e_tw[conf[:, j], j], 95)
+            assert np.isclose(m["random_p95_twin_resolved_confident_deg"][j], p95)
+            assert th["warn_threshold_deg"][j] == min(90.0, np.ceil(max([2, 2, 2, 3, 3, 5][j], p95)))
+        assert th["error_threshold_deg"][j] == 2 * th["warn_threshold_deg"][j]
     assert "wrist twin resolved" in (tmp_path / "eval" / "evaluation.md").read_text()
     # the node's loader says what is wrong when the fovea's file is missing
     from armpose_ros.estimator import Estimator, ModelError
@@ -130,3 +138,13 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     (out / md.fovea.file).unlink()
     with pytest.raises(ModelError, match="fovea model file not found"):
         Estimator.load(path)
+
+
+def test_suggested_thresholds_follow_the_confident_errors_95th_percentile():
+    from training.evaluate import suggest_thresholds
+
+    rep = {"modes": {"refine": {"random_p95_twin_resolved_confident_deg": [1.0, 4.2, None, 7.5, 200.0, 3.0],
+                                "random_rmse_confident_deg": [30.0, 2.0, None, 4.0, 90.0, 2.0]}}}
+    th = suggest_thresholds(rep)
+    assert th["warn_threshold_deg"] == [2.0, 5.0, 90.0, 8.0, 90.0, 5.0]  # floors, ceil, never checked, cap
+    assert th["error_threshold_deg"] == [4.0, 10.0, 180.0, 16.0, 180.0, 10.0]

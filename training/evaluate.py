@@ -164,16 +164,19 @@ def add_metrics(model, P_initial, labels, q, q_true) -> dict:
             "ADD_AUC_0_100mm": float(np.trapezoid(acc, th) / 100.0)}
 
 
-def suggest_thresholds(report: dict, mode: str = "refine", warn_factor: float = 3.0,
+def suggest_thresholds(report: dict, mode: str = "refine", quantile_key: str = "random_p95_twin_resolved_confident_deg",
                        floor_deg=(2.0, 2.0, 2.0, 3.0, 3.0, 5.0)) -> dict:
-    """Per-joint WARN / ERROR thresholds (deg) for the fault monitor from the measured error of the
-    estimates it compares (confidence >= 0.5): WARN = 3 x RMSE (at least a floor), ERROR = 2 x WARN."""
-    rmse = report["modes"][mode]["random_rmse_confident_deg"]
-    warn = [float(min(90.0, np.ceil(max(f, warn_factor * (r if r is not None else 90.0)))))
-            for r, f in zip(rmse, floor_deg, strict=True)]
-    return {"mode": mode, "rule": f"warn = max(floor, {warn_factor} x RMSE of confident estimates), error = 2 x warn "
-                                  "(at most 90 / 180)",
-            "rmse_confident_deg": rmse, "warn_threshold_deg": warn, "error_threshold_deg": [2 * w for w in warn]}
+    """Per-joint WARN / ERROR thresholds (deg) for the fault monitor from the errors of the estimates it
+    compares (confidence >= 0.5, the wrist twin nearer the truth): WARN = their 95th percentile (at least
+    a floor), ERROR = 2 x WARN.  A percentile, not a multiple of the RMSE: the errors are heavy-tailed
+    (joint 1's rare half turns), and an RMSE they dominate would put the thresholds out of reach."""
+    p95 = report["modes"][mode][quantile_key]
+    warn = [float(min(90.0, np.ceil(max(f, p if p is not None else 90.0))))
+            for p, f in zip(p95, floor_deg, strict=True)]
+    return {"mode": mode, "rule": "warn = max(floor, 95th percentile of the confident estimates' errors), "
+                                  "error = 2 x warn (at most 90 / 180)",
+            "p95_confident_deg": p95, "rmse_confident_deg": report["modes"][mode]["random_rmse_confident_deg"],
+            "warn_threshold_deg": warn, "error_threshold_deg": [2 * w for w in warn]}
 
 
 def timing_ms(t: list) -> dict:
@@ -271,6 +274,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
                                                        else None for j in range(6)],
             "random_median_twin_resolved_confident_deg": [float(np.median(e_tw[conf[:, j], j]))
                                                           if conf[:, j].any() else None for j in range(6)],
+            "random_p95_twin_resolved_confident_deg": [float(np.percentile(e_tw[conf[:, j], j], 95))
+                                                       if conf[:, j].any() else None for j in range(6)],
             "sweep_rmse_deg": sweep_rmse,
             "sweep_median_deg": [float(np.median(e_sw[j_sweep == j, j])) for j in range(6)],
             "random_rmse_confident_deg": confident,
@@ -350,6 +355,8 @@ def markdown(r: dict) -> str:
             ("link visibility > 90 %, wrist twin resolved", "gt90_rmse_twin_resolved_deg"),
             ("random MAE, confidence >= 0.5, wrist twin resolved", "random_mae_twin_resolved_confident_deg"),
             ("random median, confidence >= 0.5, wrist twin resolved", "random_median_twin_resolved_confident_deg"),
+            ("random 95th percentile, confidence >= 0.5, wrist twin resolved",
+             "random_p95_twin_resolved_confident_deg"),
             ("fraction with confidence >= 0.5", "random_confident_fraction"),
             ("sigma_q scale (the model's calibration)", "sigma_scale"),
             ("median abs error / sigma_q (0.67 when calibrated)", "error_over_sigma_median"),
@@ -386,6 +393,8 @@ def markdown(r: dict) -> str:
     if th:
         lines += ["", "## Fault-monitor thresholds derived from this evaluation", "", th["rule"] + ":", "",
                   "| | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---:|---:|---:|---:|---:|---:|",
+                  "| 95th percentile of the error, confident (deg) | "
+                  + " | ".join(_f(v, 2) for v in th.get("p95_confident_deg", [None] * 6)) + " |",
                   "| RMSE, confident (deg) | " + " | ".join(_f(v, 2) for v in th["rmse_confident_deg"]) + " |",
                   "| WARN (deg) | " + " | ".join(_f(v, 0) for v in th["warn_threshold_deg"]) + " |",
                   "| ERROR (deg) | " + " | ".join(_f(v, 0) for v in th["error_threshold_deg"]) + " |"]
