@@ -87,9 +87,8 @@ class Estimator:
         if fitter is None:
             from .fitting import PoseFitter
 
-            cal = md.calibration.sigma_scale.get(fit_mode) if md.calibration is not None else None
             fitter = PoseFitter(md.robot, md.keypoints.P_initial, md.keypoints.labels, T_V=md.T_V, mode=fit_mode,
-                                allow_unobserved=True, sigma_scale=1.0 if cal is None else cal)
+                                allow_unobserved=True, sigma_scale=md.sigma_scale(fit_mode))
         self.fitter = fitter
         self.track = track  # resolve the periodic joints (a4, a6) nearest the previous estimate
         self._q_prev: np.ndarray | None = None

@@ -152,6 +152,10 @@ class ModelMetadata:
     def output_shape(self) -> tuple[int, int, int]:
         return (len(self.viewpoints), len(self.keypoints), 3)
 
+    def sigma_scale(self, mode: str):
+        """The calibration's factors on the fit's sigma_q for fit ``mode`` (1.0 when not calibrated)."""
+        return 1.0 if self.calibration is None else self.calibration.sigma_scale.get(mode, 1.0)
+
     @property
     def T_V(self) -> np.ndarray:
         return stack_T_V(self.viewpoints)

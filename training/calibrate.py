@@ -34,15 +34,19 @@ CALIB_SEED_BASE = 3_000_017  # disjoint from training (small seeds) and the eval
 GAUSS_MEDIAN_ABS = 0.6745  # median |x| / sigma of a normal variable
 
 
+def error_over_sigma(errors_deg: np.ndarray, sigma_q_rad: np.ndarray) -> np.ndarray:
+    """|error| / sigma_q per image and joint (errors in degrees, sigma_q in radians as the fitter gives it)."""
+    return np.abs(np.asarray(errors_deg, dtype=float)) / np.degrees(np.maximum(np.asarray(sigma_q_rad, float), 1e-12))
+
+
 def sigma_scale(errors_deg: np.ndarray, sigma_q_rad: np.ndarray, observed: np.ndarray | None = None) -> np.ndarray:
     """Per joint, median(|error| / sigma_q) / 0.6745 over the images where the joint was observed."""
-    e = np.abs(np.asarray(errors_deg, dtype=float))
-    s = np.degrees(np.maximum(np.asarray(sigma_q_rad, dtype=float), 1e-12))
-    ok = np.ones_like(e, dtype=bool) if observed is None else np.asarray(observed, dtype=bool)
-    out = np.ones(e.shape[1])
-    for j in range(e.shape[1]):
+    r = error_over_sigma(errors_deg, sigma_q_rad)
+    ok = np.ones_like(r, dtype=bool) if observed is None else np.asarray(observed, dtype=bool)
+    out = np.ones(r.shape[1])
+    for j in range(r.shape[1]):
         if ok[:, j].any():
-            out[j] = float(np.median(e[ok[:, j], j] / s[ok[:, j], j])) / GAUSS_MEDIAN_ABS
+            out[j] = float(np.median(r[ok[:, j], j])) / GAUSS_MEDIAN_ABS
     return np.maximum(out, 1e-3)
 
 

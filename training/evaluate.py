@@ -32,6 +32,8 @@ from armpose_ros.fitting import PoseFitter  # noqa: E402
 from armpose_ros.inference import PerspectiveGeneratorRuntime  # noqa: E402
 from armpose_ros.kinematics import wrap_angle  # noqa: E402
 
+from .calibrate import error_over_sigma  # noqa: E402
+
 PAPER_TABLE_II = {  # link: {visibility %: RMSE deg}
     1: {30: 6.7, 50: 2.7, 70: 2.2}, 2: {30: 10.2, 50: 3.9, 70: 3.1}, 3: {30: 12.2, 50: 6.8, 70: 6.1},
     4: {30: 41.2, 50: 16.1, 70: 7.4}, 5: {30: 34.1, 50: 10.1, 70: 6.1}, 6: {30: 88.7, 50: 56.7, 70: 22.1},
@@ -68,9 +70,9 @@ def make_fitters(md, calibrated: bool = True) -> dict[str, PoseFitter]:
 
     kp = md.keypoints
     metric = {"refine_depth": camera_depth_metric(md.camera.T_base_camera, DEPTH_WEIGHT)}
-    cal = md.calibration.sigma_scale if (calibrated and md.calibration is not None) else {}
     return {m: PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode=m.split("_")[0], allow_unobserved=True,
-                          residual_metric=metric.get(m), sigma_scale=cal.get(m, 1.0)) for m in MODES}
+                          residual_metric=metric.get(m), sigma_scale=md.sigma_scale(m) if calibrated else 1.0)
+            for m in MODES}
 
 
 def sweep_poses(model, rng, step_deg: float = 1.0, checker=None) -> tuple[np.ndarray, np.ndarray]:
@@ -283,7 +285,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             # calibration check: the confidence claims P(|error| < tolerance); a calibrated sigma_q gives
             # median |error| / sigma_q = 0.674 (Gaussian) and a mean confidence near the fraction within tolerance
             "sigma_scale": fitters[m].sigma_scale.tolist(),
-            "error_over_sigma_median": np.median(e_tw / np.degrees(np.maximum(rand["sigma_q"][m], 1e-12)), 0).tolist(),
+            "error_over_sigma_median": np.median(error_over_sigma(e_tw, rand["sigma_q"][m]), 0).tolist(),
             "confidence_mean": rand["confidence"][m].mean(0).tolist(),
             "within_tolerance_fraction": (e_tw < np.degrees(fitters[m].angle_tolerance)).mean(0).tolist(),
             "random_rmse_deg": np.sqrt((e_rd ** 2).mean(0)).tolist(),
