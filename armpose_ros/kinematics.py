@@ -204,9 +204,35 @@ class RobotModel:
         The angles are brought into the limits; None when the robot has no such wrist or the twin is outside."""
         if not self.has_wrist_flip:
             return None
-        f = self._flip_mod(np.asarray(q, dtype=float).reshape(self.dof))
+        return self._into_limits(self._flip_mod(np.asarray(q, dtype=float).reshape(self.dof)),
+                                 (self.dof - 3, self.dof - 1))
+
+    def shoulder_twin(self, q) -> np.ndarray | None:
+        """The shoulder's near-twin of q: (q1 + pi, -pi - q2, -q3), the wrist joints unchanged.
+
+        Not an exact twin: on the KR 6 it moves the arm's link origins by 50-133 mm (the shoulder offset, and
+        every link shows its other side), but a single image with link 1 hidden and the arm seen side-on is
+        read either way (the evaluation's joint-1 half turns are all of this form).  Angles brought into the
+        limits; None for an arm without a spherical wrist (not this kind of arm) or when the twin is outside."""
+        if not (self.has_wrist_flip and self.dof == 6):
+            return None
+        f = np.asarray(q, dtype=float).reshape(self.dof).copy()
+        f[0] += np.pi
+        f[1] = -np.pi - f[1]
+        f[2] = -f[2]
+        return self._into_limits(f, (0, 1, 2))
+
+    def image_twins(self, q) -> list[np.ndarray]:
+        """The poses a single image may be read as instead of q: the wrist twin, the shoulder twin and both
+        (those within the limits).  The fault monitor compares an encoder with the one nearest it."""
+        tw = [self.wrist_flip(q), self.shoulder_twin(q)]
+        if tw[1] is not None:
+            tw.append(self.wrist_flip(tw[1]))
+        return [t for t in tw if t is not None]
+
+    def _into_limits(self, f: np.ndarray, joints) -> np.ndarray | None:
         two_pi = 2.0 * np.pi
-        for j in (self.dof - 3, self.dof - 1):
+        for j in joints:
             for k in (0, -1, 1, -2, 2):
                 if self.lower[j] <= f[j] + k * two_pi <= self.upper[j]:
                     f[j] += k * two_pi

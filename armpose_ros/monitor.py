@@ -7,17 +7,27 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   every checked frame for ``persistence_s`` (short noise bursts do not alarm);
 * **hysteresis**: a raised level clears only after the discrepancy stayed below
   ``clear_fraction`` x its threshold for ``clear_time_s``;
-* **low confidence**: a joint whose estimate confidence is below
-  ``min_confidence`` is not checked: it reports OK, "cannot be checked now (low
-  confidence)", and never ERROR.  Its timers restart; a level already raised is
-  kept (hidden while unchecked) until the joint is checked again and clears;
+* **low confidence**: a threshold is checked only while the estimate is precise
+  enough for it: the probability that the estimate's error is below the threshold
+  is at least ``min_confidence`` (0.99).  The estimate's calibrated confidence is
+  ``c = P(|error| < tol)`` for a Gaussian error (``tol`` = ``confidence_tolerance_deg``,
+  the fitter's 2 deg), so ``P(|error| < thr) = erf(thr / tol * erfinv(c))``: a large
+  ERROR threshold can be checked on an estimate too vague for the WARN one.  A
+  joint with neither checkable reports OK, "cannot be checked now (low
+  confidence)", and never ERROR; a level already raised is kept (hidden while
+  unchecked) until the joint is checked again and clears.  Unchecked frames
+  neither break nor reset a run above (or below) a threshold; a gap of more than
+  ``persistence_s`` without a check restarts the timers;
 * **no encoder value** at an image stamp (dropout, NaN): the joint keeps its
   level and its timers; after ``stale_after_s`` without a comparison it is STALE;
-* **image twins**: poses the camera cannot tell apart (``equivalent``, e.g. the
-  spherical wrist's flip ``RobotModel.wrist_flip``: joint 4 + 180 deg, joint 5
-  negated, joint 6 + 180 deg puts the flange and the tool at the same place) are
-  equally good readings of the image, so the encoder is compared with the twin
-  nearest to it; the reported estimate is that twin.
+* **image twins**: poses the camera cannot tell apart (``equivalent``, e.g.
+  ``RobotModel.image_twins``: the spherical wrist's flip, joint 4 + 180 deg, joint 5
+  negated, joint 6 + 180 deg, which puts the flange and the tool at the same place,
+  and the shoulder's near-twin, joint 1 + 180 deg, joint 2 -> -180 - joint 2, joint 3
+  negated, which a single image with link 1 hidden reads either way) are equally
+  good readings of the image, so the encoder is compared with the twin nearest to
+  it; the reported estimate is that twin.  A fault that put the encoder exactly on
+  a twin would go unseen (it moves three joints by tens of degrees at once).
 
 Times are the image stamps (seconds), so replays at any speed behave the same.
 Levels use diagnostic_msgs' numbering (OK 0, WARN 1, ERROR 2, STALE 3).
@@ -29,6 +39,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
+from scipy.special import erf, erfinv
 
 from .kinematics import wrap_angle
 
@@ -41,6 +52,7 @@ class Level(IntEnum):
 
 
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
+WARN_UNCHECKED = "checked against the ERROR threshold only (too little confidence for WARN)"
 
 
 @dataclass(frozen=True)
@@ -51,8 +63,9 @@ class MonitorConfig:
     persistence_s: float = 0.5
     clear_fraction: float = 0.7
     clear_time_s: float = 1.0
-    min_confidence: float = 0.5
+    min_confidence: float = 0.99  # required P(|estimate error| < threshold) to check a threshold
     stale_after_s: float = 2.0
+    confidence_tolerance_deg: float = 2.0  # the estimate's confidence is P(|error| < this)
 
     def __post_init__(self):
         n = len(self.joint_names)
@@ -69,8 +82,17 @@ class MonitorConfig:
             raise ValueError(f"clear_fraction must be in (0, 1], got {self.clear_fraction}")
         if self.persistence_s < 0 or self.clear_time_s < 0 or self.stale_after_s <= 0:
             raise ValueError("persistence_s and clear_time_s must be >= 0, stale_after_s > 0")
-        if not 0.0 <= self.min_confidence <= 1.0:
-            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if not 0.0 <= self.min_confidence < 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
+        if not self.confidence_tolerance_deg > 0:
+            raise ValueError(f"confidence_tolerance_deg must be positive, got {self.confidence_tolerance_deg}")
+
+    def checkable(self, confidence, threshold_deg) -> np.ndarray:
+        """Whether an estimate of this confidence (P(|error| < tol)) can check this threshold: P(|error| < threshold)
+        >= min_confidence, for a Gaussian error."""
+        c = np.clip(np.nan_to_num(np.asarray(confidence, dtype=float), nan=0.0), 0.0, 1.0)
+        p = erf(np.asarray(threshold_deg, dtype=float) / self.confidence_tolerance_deg * erfinv(c))
+        return np.where(c >= 1.0, True, p >= self.min_confidence)
 
 
 @dataclass(frozen=True)
@@ -96,8 +118,12 @@ class _Latch:
     active: bool = False
     above_since: float | None = None  # first stamp of the current run above the threshold
     below_since: float | None = None  # first stamp of the current run below the clear threshold
+    last_t: float | None = None  # the last stamp this level was checked
 
     def step(self, t: float, d: float, thr: float, cfg: MonitorConfig) -> None:
+        if self.last_t is not None and t - self.last_t > cfg.persistence_s:
+            self.restart_timers()  # unchecked for longer than the persistence: start over
+        self.last_t = t
         if not self.active:
             self.below_since = None
             if d >= thr:
@@ -117,6 +143,7 @@ class _Latch:
 
     def restart_timers(self) -> None:
         self.above_since = self.below_since = None
+        self.last_t = None
 
 
 @dataclass
@@ -133,7 +160,8 @@ class _Joint:
 
 class FaultMonitor:
     def __init__(self, config: MonitorConfig, equivalent=None):
-        """``equivalent``: q -> the image-equivalent twin of an estimate (or None), e.g. ``RobotModel.wrist_flip``."""
+        """``equivalent``: q -> the image twins of an estimate: one pose, a list of poses (None entries skipped) or
+        None, e.g. ``RobotModel.image_twins``."""
         self.config = config
         self.equivalent = equivalent
         self.warn = np.radians(np.asarray(config.warn_deg, dtype=float))
@@ -167,22 +195,15 @@ class FaultMonitor:
         est = np.asarray(estimate, dtype=float).reshape(n)
         conf = np.asarray(confidence, dtype=float).reshape(n)
         enc = np.full(n, np.nan) if encoder is None else np.asarray(encoder, dtype=float).reshape(n)
-        d = np.abs(wrap_angle(est - enc))
-        if self.equivalent is not None and np.all(np.isfinite(est)):
-            twin = self.equivalent(est)
-            if twin is not None:
-                dt = np.abs(wrap_angle(np.asarray(twin, dtype=float) - enc))
-                moved = np.abs(wrap_angle(twin - est)) > 1e-9  # the joints the twin changes
-                ok = moved & np.isfinite(enc)
-                if ok.any() and dt[ok].max() < d[ok].max():
-                    est, d = np.asarray(twin, dtype=float), dt
+        est, d = nearest_twin(est, enc, self.equivalent)
+        warn_ok = cfg.checkable(conf, cfg.warn_deg)
+        error_ok = cfg.checkable(conf, cfg.error_deg)
         out = []
         for j, name in enumerate(cfg.joint_names):
             st = self._joints[j]
             common = dict(encoder=enc[j], estimate=est[j], confidence=conf[j], warn=self.warn[j], error=self.error[j])
-            if not np.isfinite(est[j]) or not (conf[j] >= cfg.min_confidence):
-                st.warn.restart_timers()
-                st.error.restart_timers()
+            check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
+            if not (check_warn or check_error):
                 st.last_checked = t  # the joint was looked at: not stale, just not checkable
                 rep = JointReport(name, Level.OK, LOW_CONFIDENCE, discrepancy=d[j], checked=False, **common)
             elif not np.isfinite(enc[j]):
@@ -195,11 +216,14 @@ class FaultMonitor:
                     rep = JointReport(name, lvl, _message(lvl) + "; no encoder value at this image (not compared)",
                                       checked=False, **common)
             else:
-                st.warn.step(t, d[j], self.warn[j], cfg)
-                st.error.step(t, d[j], self.error[j], cfg)
+                if check_warn:
+                    st.warn.step(t, d[j], self.warn[j], cfg)
+                if check_error:
+                    st.error.step(t, d[j], self.error[j], cfg)
                 st.last_checked = t
                 lvl = st.latched
-                rep = JointReport(name, lvl, _message(lvl), discrepancy=d[j], checked=True, **common)
+                msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
+                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, **common)
             st.report = rep
             out.append(rep)
         return out
@@ -211,6 +235,34 @@ class FaultMonitor:
 
     def levels(self) -> list[Level]:
         return [r.level for r in self.reports()]
+
+
+def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.ndarray, np.ndarray]:
+    """Of the estimate (dof,) and its image twins (``equivalent(est)``) the one nearest the encoder (dof,),
+    and its per-joint discrepancies ``|wrap(twin - encoder)|``.
+
+    The largest discrepancy over the joints that some twin changes (and that have an encoder value) decides,
+    so a fault on another joint does not sway the choice."""
+    d = np.abs(wrap_angle(est - enc))
+    if equivalent is None or not np.isfinite(enc).any() or not np.all(np.isfinite(est)):
+        return est, d
+    twins = equivalent(est)
+    if twins is None:
+        return est, d
+    if isinstance(twins, np.ndarray) and twins.ndim == 1:
+        twins = [twins]
+    twins = [np.asarray(tw, dtype=float).reshape(est.shape) for tw in twins if tw is not None]
+    if not twins:
+        return est, d
+    moved = np.any([np.abs(wrap_angle(tw - est)) > 1e-9 for tw in twins], axis=0) & np.isfinite(enc)
+    if not moved.any():
+        return est, d
+    best, best_d = est, d
+    for tw in twins:
+        dt = np.abs(wrap_angle(tw - enc))
+        if dt[moved].max() < best_d[moved].max():
+            best, best_d = tw, dt
+    return best, best_d
 
 
 def _message(level: Level) -> str:

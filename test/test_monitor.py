@@ -11,7 +11,7 @@ DT = 1 / 30
 
 
 def monitor(**kw):
-    cfg = dict(persistence_s=0.5, clear_fraction=0.7, clear_time_s=1.0, min_confidence=0.5, stale_after_s=2.0)
+    cfg = dict(persistence_s=0.5, clear_fraction=0.7, clear_time_s=1.0, min_confidence=0.99, stale_after_s=2.0)
     cfg.update(kw)
     return FaultMonitor(MonitorConfig(J, WARN, ERROR, **cfg))
 
@@ -257,3 +257,96 @@ def test_the_wrist_twin_is_not_an_alarm_but_a_single_joint_offset_still_is():
     mon = FaultMonitor(MonitorConfig(J, WARN, ERROR), equivalent=robot.wrist_flip)
     ts, lv = run(mon, 3.0, enc, estimate=twin_estimate)
     assert (np.delete(lv, 4, axis=1) == Level.OK).all() and lv[-1, 4] == Level.ERROR
+
+
+def test_the_shoulder_twin_is_not_an_alarm_but_a_stuck_joint_1_still_is():
+    """A single image with link 1 hidden is read as q or as its shoulder near-twin (q1 + 180, -180 - q2, -q3):
+    an estimate that read the twin agrees with a healthy encoder; a stuck joint 1 encoder is still an ERROR on
+    joint 1 alone."""
+    from training.robot_mesh import kr6
+
+    robot = kr6("gripper")[0].model
+
+    def motion_1(t):  # joint 1 sweeps 20-60 deg, the rest as in motion(): the twin within the limits throughout
+        q = motion(t)
+        q[0] = np.radians(40.0 + 20.0 * np.sin(1.2 * t))
+        return q
+
+    q = motion_1(0.7)
+    tw = robot.shoulder_twin(q)
+    assert tw is not None and np.allclose(robot.shoulder_twin(tw), q)  # an involution
+    assert np.degrees(np.abs(tw - q))[0] > 100 and np.allclose(tw[3:], q[3:])
+    assert all(robot.in_limits(x) for x in robot.image_twins(q)) and len(robot.image_twins(q)) == 3
+
+    def twin_estimate(t):
+        return robot.shoulder_twin(motion_1(t))
+
+    mon = FaultMonitor(MonitorConfig(J, WARN, ERROR), equivalent=robot.image_twins)
+    ts, lv = run(mon, 3.0, motion_1, estimate=twin_estimate)
+    assert (lv == Level.OK).all()
+    assert np.allclose([x.estimate for x in mon.reports()], motion_1(ts[-1]), atol=1e-9)
+
+    def stuck(t):
+        e = motion_1(t)
+        e[0] = motion_1(1.0)[0] if t > 1.0 else e[0]
+        return e
+
+    mon = FaultMonitor(MonitorConfig(J, WARN, ERROR), equivalent=robot.image_twins)
+    ts, lv = run(mon, 3.0, stuck, estimate=twin_estimate)
+    assert (lv[:, 1:] == Level.OK).all() and lv[-1, 0] == Level.ERROR
+
+
+def test_a_threshold_is_checked_only_when_the_estimate_is_precise_enough_for_it():
+    """confidence c = P(|error| < 2 deg) of a Gaussian error; a threshold is checkable when P(|error| < thr) >= 0.99,
+    i.e. thr >= 2.58 sigma: an estimate too vague for WARN can still check a large ERROR threshold."""
+    from scipy.special import erf
+
+    cfg = MonitorConfig(J, WARN, ERROR)
+    for sigma in (0.5, 2.0, 5.0):
+        c = erf(2.0 / (np.sqrt(2.0) * sigma))
+        assert cfg.checkable(c, 2.60 * sigma) and not cfg.checkable(c, 2.55 * sigma)
+    assert cfg.checkable(1.0, 0.01) and not cfg.checkable(0.0, 179.0) and not cfg.checkable(np.nan, 179.0)
+
+    sigma4 = erf(2.0 / (np.sqrt(2.0) * 4.0))  # sigma 4 deg: checks thresholds >= 10.3 deg
+
+    def conf(t):
+        c = np.ones(6)
+        c[2] = sigma4
+        return c
+
+    def enc(t):
+        e = motion(t)
+        e[2] += np.radians(30.0)  # far above joint 3's ERROR threshold (8 deg), sigma 4 deg cannot check WARN (4)
+        return e
+
+    wide = (3.0, 3.0, 4.0, 6.0, 6.0, 12.0), (6.0, 6.0, 12.0, 12.0, 12.0, 25.0)
+    mon = FaultMonitor(MonitorConfig(J, *wide))
+    ts, lv = run(mon, 2.0, enc, confidence=conf)
+    assert lv[-1, 2] == Level.ERROR and (lv[:, [0, 1, 3, 4, 5]] == Level.OK).all()
+    r = mon.reports()[2]
+    assert r.checked and "ERROR threshold only" in r.message
+    mon = FaultMonitor(MonitorConfig(J, (3.0, 3.0, 4.0, 6.0, 6.0, 12.0), (6.0, 6.0, 8.0, 12.0, 12.0, 25.0)))
+    ts, lv = run(mon, 2.0, enc, confidence=conf)  # ERROR at 8 deg < 10.3: joint 3 cannot be checked at all
+    assert (lv[:, 2] == Level.OK).all() and mon.reports()[2].message == LOW_CONFIDENCE
+
+
+def test_short_unconfident_gaps_pause_the_persistence_long_ones_restart_it():
+    def enc(t):
+        e = motion(t)
+        e[1] += np.radians(10.0)  # above joint 2's ERROR threshold (6 deg) from t = 0
+        return e
+
+    def gappy(gap_s):
+        def conf(t):
+            c = np.ones(6)
+            if 0.3 <= t < 0.3 + gap_s:
+                c[1] = 0.05  # cannot be checked
+            return c
+        return conf
+
+    ts, lv = run(monitor(), 2.0, enc, confidence=gappy(0.2))  # 0.3 s above, 0.2 s unchecked, then above again
+    t_err = first(ts, lv[:, 1] == Level.ERROR)
+    assert 0.5 - DT / 2 <= t_err <= 0.5 + DT  # the gap neither broke nor reset the run: raised at 0.5 s as without it
+    ts, lv = run(monitor(), 2.0, enc, confidence=gappy(0.6))  # longer than the persistence: start over at 0.9 s
+    t_err = first(ts, lv[:, 1] == Level.ERROR)
+    assert 0.9 + 0.5 - DT <= t_err <= 0.9 + 0.5 + 2 * DT

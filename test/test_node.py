@@ -247,7 +247,8 @@ def test_tiny_onnx_model_end_to_end(make_node, tiny_model):
                 "frames dropped (busy)", "onnx p50 (ms)", "fit p50 (ms)"):
         assert key in pipe
     a1 = values(status(arr, "joint_a1"))
-    assert a1["warn threshold (deg)"] == "3.000" and a1["error threshold (deg)"] == "6.000"
+    assert a1["warn threshold (deg)"] == f"{node.params['warn_threshold_deg'][0]:.3f}"
+    assert a1["error threshold (deg)"] == f"{node.params['error_threshold_deg'][0]:.3f}"
     for key in ("encoder (deg)", "estimate (deg)", "discrepancy (deg)", "confidence"):
         assert key in a1
     assert status(arr, "joint_a1").level in (OK, WARN)  # never ERROR on a near-home tiny model
@@ -262,7 +263,9 @@ def test_tiny_onnx_model_end_to_end(make_node, tiny_model):
 
 def test_constant_offset_raises_error_on_that_joint_only_and_clears(make_node):
     pers, clear = 0.3, 0.3
-    node, drv = make_node({"persistence_s": pers, "clear_time_s": clear, "diagnostics_period_s": 30.0})
+    node, drv = make_node({"persistence_s": pers, "clear_time_s": clear, "diagnostics_period_s": 30.0,
+                           "warn_threshold_deg": [3.0, 3.0, 4.0, 6.0, 6.0, 12.0],  # 10 deg on a3 is an ERROR
+                           "error_threshold_deg": [6.0, 6.0, 8.0, 12.0, 12.0, 25.0]})
     t0, t_on, t_off, dt = 2000.0, 2000.5, 2001.5, 0.05
     for k in range(int(2.6 / dt)):
         t = t0 + k * dt

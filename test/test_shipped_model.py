@@ -17,8 +17,9 @@ pytestmark = pytest.mark.skipif(not MODEL.is_file(), reason=f"no shipped model y
 
 def test_shipped_model_files():
     assert MODEL.is_file(), f"the shipped model is missing: {MODEL}"
-    assert MODEL.stat().st_size < 20e6
     md = ModelMetadata.load(MODEL.with_suffix(".json"))
+    files = [MODEL, MODEL.with_suffix(".json")] + ([MODEL.parent / md.fovea.file] if md.fovea else [])
+    assert sum(f.stat().st_size for f in files) < 20e6  # the whole model, second stage included
     assert md.robot.joint_names == [f"joint_a{i}" for i in range(1, 7)]
     assert md.tool.name == "gripper" and len(md.viewpoints) == 4
     assert 0.005 <= len(md.keypoints) / 20293 <= 0.02

@@ -123,14 +123,19 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     e = angle_errors(raw["rand_q_refine"], raw["rand_q_true"])
     assert np.allclose(e_tw.mean(0), tw) and np.all(e_tw[:, 3:].max(1) <= e[:, 3:].max(1) + 1e-9)
     assert np.allclose(np.median(e, 0), m["random_median_deg"])
-    th = r["suggested_thresholds"]  # WARN = the confident errors' 95th percentile (with a floor), ERROR = 2 x WARN
     conf = raw["rand_confidence_refine"] >= 0.5
     for j in range(6):
         if conf[:, j].any():
             p95 = np.percentile(e_tw[conf[:, j], j], 95)
             assert np.isclose(m["random_p95_twin_resolved_confident_deg"][j], p95)
-            assert th["warn_threshold_deg"][j] == min(90.0, np.ceil(max([2, 2, 2, 3, 3, 5][j], p95)))
-        assert th["error_threshold_deg"][j] == 2 * th["warn_threshold_deg"][j]
+    from training.evaluate import monitor_errors, suggest_thresholds
+
+    th = r["suggested_thresholds"]  # from the errors the monitor would see, by the evaluation's own rule
+    e_mon = monitor_errors(md.robot, raw["rand_q_refine"], raw["rand_q_true"])
+    assert np.all(e_mon <= e_tw + 1e-9)  # the twin nearest the truth: never worse than the wrist-resolved one
+    again = suggest_thresholds(e_mon, raw["rand_confidence_refine"])
+    assert th["warn_threshold_deg"] == again["warn_threshold_deg"]
+    assert th["error_threshold_deg"] == again["error_threshold_deg"]
     assert "wrist twin resolved" in (tmp_path / "eval" / "evaluation.md").read_text()
     # the node's loader says what is wrong when the fovea's file is missing
     from armpose_ros.estimator import Estimator, ModelError
@@ -140,11 +145,27 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
         Estimator.load(path)
 
 
-def test_suggested_thresholds_follow_the_confident_errors_95th_percentile():
+def test_suggested_thresholds_are_exceeded_by_few_of_the_frames_able_to_check_them():
+    from armpose_ros.monitor import MonitorConfig
     from training.evaluate import suggest_thresholds
 
-    rep = {"modes": {"refine": {"random_p95_twin_resolved_confident_deg": [1.0, 4.2, None, 7.5, 200.0, 3.0],
-                                "random_rmse_confident_deg": [30.0, 2.0, None, 4.0, 90.0, 2.0]}}}
-    th = suggest_thresholds(rep)
-    assert th["warn_threshold_deg"] == [2.0, 5.0, 90.0, 8.0, 90.0, 5.0]  # floors, ceil, never checked, cap
-    assert th["error_threshold_deg"] == [4.0, 10.0, 180.0, 16.0, 180.0, 10.0]
+    rng = np.random.default_rng(0)
+    n = 4000
+    e = np.abs(rng.normal(0.0, 2.0, size=(n, 6)))  # deg: a calibrated estimator with sigma 2 deg ...
+    conf = np.full((n, 6), 0.683)  # ... whose confidence P(|error| < 2 deg) says so
+    e[:, 1] *= 3.0  # joint 2 errs three times more than its confidence claims
+    conf[:, 2] = 0.01  # joint 3: too vague to check anything (sigma ~ 250 deg)
+    conf[: n // 2, 3] = 0.999  # joint 4: half the frames are very sure (and right)
+    e[: n // 2, 3] = np.abs(rng.normal(0.0, 0.6, size=n // 2))
+    th = suggest_thresholds(e, conf)
+    w, er = th["warn_threshold_deg"], th["error_threshold_deg"]
+    assert w[0] == 6.0 and er[0] == 7.0  # checkable from 2.58 sigma (5.2 deg) on, where < 1 % are above
+    assert w[1] > w[0] and er[1] > er[0]  # underclaimed errors need wider thresholds
+    assert w[2] == 90.0 and er[2] == 180.0  # never checkable: no useful check
+    assert w[3] == 3.0  # the floor: the sure frames (sigma 0.6 deg) alone can check 3 deg, and none exceed it
+    cfg = MonitorConfig(tuple("abcdef"), (1.0,) * 6, (2.0,) * 6)
+    for j in (0, 1, 3, 4, 5):
+        for key, thr, lim in (("warn", w[j], 0.05), ("error", er[j], 0.01)):
+            chk = cfg.checkable(conf[:, j], thr)
+            assert chk.sum() >= 50 and (e[chk, j] > thr).mean() <= lim
+            assert th["per_joint"][j][f"{key}_exceeded_fraction"] == pytest.approx((e[chk, j] > thr).mean())

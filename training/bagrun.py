@@ -53,7 +53,7 @@ class OracleEstimator:
 
     model_name = "oracle"
 
-    def __init__(self, bag, noise_deg: float = 0.3, seed: int = 0, occluded_confidence: float = 0.2):
+    def __init__(self, bag, noise_deg: float = 0.3, seed: int = 0, occluded_confidence: float = 0.01):
         from armpose_ros.camera import CameraModel
         from armpose_ros.description import load_description
         from training.scenario import read_ground_truth

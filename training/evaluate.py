@@ -166,19 +166,72 @@ def add_metrics(model, P_initial, labels, q, q_true) -> dict:
             "ADD_AUC_0_100mm": float(np.trapezoid(acc, th) / 100.0)}
 
 
-def suggest_thresholds(report: dict, mode: str = "refine", quantile_key: str = "random_p95_twin_resolved_confident_deg",
-                       floor_deg=(2.0, 2.0, 2.0, 3.0, 3.0, 5.0)) -> dict:
-    """Per-joint WARN / ERROR thresholds (deg) for the fault monitor from the errors of the estimates it
-    compares (confidence >= 0.5, the wrist twin nearer the truth): WARN = their 95th percentile (at least
-    a floor), ERROR = 2 x WARN.  A percentile, not a multiple of the RMSE: the errors are heavy-tailed
-    (joint 1's rare half turns), and an RMSE they dominate would put the thresholds out of reach."""
-    p95 = report["modes"][mode][quantile_key]
-    warn = [float(min(90.0, np.ceil(max(f, p if p is not None else 90.0))))
-            for p, f in zip(p95, floor_deg, strict=True)]
-    return {"mode": mode, "rule": "warn = max(floor, 95th percentile of the confident estimates' errors), "
-                                  "error = 2 x warn (at most 90 / 180)",
-            "p95_confident_deg": p95, "rmse_confident_deg": report["modes"][mode]["random_rmse_confident_deg"],
-            "warn_threshold_deg": warn, "error_threshold_deg": [2 * w for w in warn]}
+def monitor_errors(model, q, q_true) -> np.ndarray:
+    """Angle errors (deg) the fault monitor sees on a healthy encoder: of the estimate and its image twins
+    (``RobotModel.image_twins``: the wrist twin and the shoulder's near-twin) the one nearest the truth, chosen
+    as the monitor chooses (``armpose_ros.monitor.nearest_twin``)."""
+    from armpose_ros.monitor import nearest_twin
+
+    return np.degrees(np.stack([nearest_twin(np.asarray(a, float), np.asarray(b, float), model.image_twins)[1]
+                                for a, b in zip(q, q_true, strict=True)]))
+
+
+WARN_EXCEED = 0.05  # a WARN threshold is exceeded by at most this fraction of the frames it checks (healthy)
+ERROR_EXCEED = 0.01  # an ERROR threshold by at most this fraction
+
+
+def suggest_thresholds(errors, confidence, floor_deg=(2.0, 2.0, 2.0, 3.0, 3.0, 5.0), warn_exceed=WARN_EXCEED,
+                       error_exceed=ERROR_EXCEED, min_frames: int = 50, config=None) -> dict:
+    """Per-joint WARN / ERROR thresholds (deg) for the fault monitor from the errors it would see on healthy
+    encoders (``monitor_errors``) and the estimates' confidences: WARN = the smallest whole degree (at least a
+    floor) that at most ``warn_exceed`` of the frames able to check it (``MonitorConfig.checkable``) exceed,
+    ERROR = the smallest above WARN that at most ``error_exceed`` exceed; each needs ``min_frames`` frames
+    able to check it (else 90 / 180 deg: no useful check).  Percentiles, not multiples of an RMSE: the errors
+    are heavy-tailed.  Persistence then demands the excess in every checked frame for ``persistence_s``."""
+    from armpose_ros.monitor import MonitorConfig
+
+    e = np.asarray(errors, dtype=float)
+    c = np.asarray(confidence, dtype=float)
+    dof = e.shape[1]
+    names = tuple(f"j{j}" for j in range(dof))
+    cfg = config or MonitorConfig(names, (1.0,) * dof, (2.0,) * dof)
+    T = np.arange(1.0, 181.0)
+
+    def rates(j):
+        chk = cfg.checkable(c[:, j, None], T[None, :])  # (N, T)
+        n = chk.sum(0)
+        exceed = (chk & (e[:, j, None] > T[None, :])).sum(0) / np.maximum(n, 1)
+        return n, exceed
+
+    warn, error, info = [], [], []
+    for j in range(dof):
+        n, ex = rates(j)
+        ok_w = (T >= floor_deg[j]) & (T <= 90) & (n >= min_frames) & (ex <= warn_exceed)
+        w = float(T[ok_w][0]) if ok_w.any() else 90.0
+        ok_e = (T > w) & (n >= min_frames) & (ex <= error_exceed)
+        er = float(T[ok_e][0]) if ok_e.any() else 180.0
+        iw, ie = int(w) - 1, int(er) - 1
+        warn.append(w)
+        error.append(er)
+        info.append({"warn_checked_fraction": float(n[iw] / len(e)), "warn_exceeded_fraction": float(ex[iw]),
+                     "error_checked_fraction": float(n[ie] / len(e)), "error_exceeded_fraction": float(ex[ie])})
+    return {"rule": f"WARN = the smallest whole degree >= a floor exceeded by at most {warn_exceed:.0%} of the "
+                    f"healthy frames confident enough to check it (P(|error| < threshold) >= {cfg.min_confidence}); "
+                    f"ERROR = the smallest above WARN exceeded by at most {error_exceed:.0%}; errors of the "
+                    f"image twin nearest the truth",
+            "min_confidence": cfg.min_confidence, "floor_deg": list(floor_deg),
+            "warn_threshold_deg": warn, "error_threshold_deg": error, "per_joint": info}
+
+
+def threshold_rows(th: dict) -> list[str]:
+    """The markdown rows of the suggested thresholds and how many frames check / exceed them."""
+    pj = th["per_joint"]
+    rows = [("WARN (deg)", th["warn_threshold_deg"], 0), ("frames able to check WARN",
+            [x["warn_checked_fraction"] for x in pj], 2), ("of those above WARN",
+            [x["warn_exceeded_fraction"] for x in pj], 3), ("ERROR (deg)", th["error_threshold_deg"], 0),
+            ("frames able to check ERROR", [x["error_checked_fraction"] for x in pj], 2),
+            ("of those above ERROR", [x["error_exceeded_fraction"] for x in pj], 3)]
+    return [f"| {name} | " + " | ".join(_f(v, d) for v in vals) + " |" for name, vals, d in rows]
 
 
 def timing_ms(t: list) -> dict:
@@ -261,7 +314,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
                 table[link][name] = {"rmse": float(np.sqrt(np.mean(e ** 2))) if sel.any() else None,
                                      "count": int(sel.sum()), "paper": PAPER_TABLE_II[link].get(int(name))
                                      if name.isdigit() else None}
-        conf = rand["confidence"][m] >= 0.5  # the node's default min_confidence: what the monitor compares
+        conf = rand["confidence"][m] >= 0.5  # "confident": more likely than not within the tolerance (2 deg)
         confident = [float(np.sqrt(np.mean(e_rd[conf[:, j], j] ** 2))) if conf[:, j].any() else None
                      for j in range(6)]
         e_tw = twin_resolved_errors(md.robot, rand["q"][m], rand["q_true"])
@@ -271,7 +324,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             "random_mae_twin_resolved_deg": e_tw.mean(0).tolist(),
             "gt90_rmse_twin_resolved_deg": [float(np.sqrt(np.mean(e_tw[vis90[:, j], j] ** 2)))
                                             if vis90[:, j].any() else None for j in range(6)],
-            # what the monitor compares: confident estimates (min_confidence 0.5), the twin nearer the encoder
+            # the confident estimates (confidence >= 0.5), the wrist twin nearer the truth
             "random_mae_twin_resolved_confident_deg": [float(e_tw[conf[:, j], j].mean()) if conf[:, j].any()
                                                        else None for j in range(6)],
             "random_median_twin_resolved_confident_deg": [float(np.median(e_tw[conf[:, j], j]))
@@ -295,7 +348,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             **add_metrics(md.robot, kp.P_initial, kp.labels, rand["q"][m], rand["q_true"]),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
         }
-    report["suggested_thresholds"] = suggest_thresholds(report)
+    e_mon = monitor_errors(md.robot, rand["q"]["refine"], rand["q_true"])
+    report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon, rand["confidence"]["refine"])}
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
     report["onnx_vs_torch"] = onnx_vs_torch_ms(runtime, torch_checkpoint)
     report["seconds"] = time.time() - t_start
@@ -395,11 +449,7 @@ def markdown(r: dict) -> str:
     if th:
         lines += ["", "## Fault-monitor thresholds derived from this evaluation", "", th["rule"] + ":", "",
                   "| | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---:|---:|---:|---:|---:|---:|",
-                  "| 95th percentile of the error, confident (deg) | "
-                  + " | ".join(_f(v, 2) for v in th.get("p95_confident_deg", [None] * 6)) + " |",
-                  "| RMSE, confident (deg) | " + " | ".join(_f(v, 2) for v in th["rmse_confident_deg"]) + " |",
-                  "| WARN (deg) | " + " | ".join(_f(v, 0) for v in th["warn_threshold_deg"]) + " |",
-                  "| ERROR (deg) | " + " | ".join(_f(v, 0) for v in th["error_threshold_deg"]) + " |"]
+                  *threshold_rows(th)]
     lines += ["", "## Time per frame (ms)", "", "| stage | p50 | p99 |", "|---|---:|---:|"]
     for k, v in r["timing_ms"].items():
         lines.append(f"| {k} | {v['p50']:.2f} | {v['p99']:.2f} |")

@@ -1,6 +1,8 @@
 """Write ``models/MODEL_CARD.md`` from the model metadata, its training log and its evaluation.
 
     python -m training.model_card --model models/kr6r900sixx.onnx --run runs/kr6r900sixx --eval reports/evaluation.json
+
+The shipped card: ``--run reports/runs/2026-12-12_v2 --notes reports/runs/2026-12-12_v3/shipped.md``.
 """
 from __future__ import annotations
 
@@ -80,7 +82,7 @@ def calibration_lines(md: ModelMetadata) -> list[str]:
             + " (joints 1-6, refine mode)."]
 
 
-def card(model: Path, run: Path | None, evaluation: Path) -> str:
+def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = None) -> str:
     md = ModelMetadata.load(model.with_suffix(".json"))
     tr = md.extra.get("training", {})
     ev = json.loads(evaluation.read_text())
@@ -148,6 +150,8 @@ def card(model: Path, run: Path | None, evaluation: Path) -> str:
               "- Synthetic data only: not yet validated on real images.",
               "- Joint 6 is seen only through the tool; angles 360 deg apart look the same (the node tracks the "
               "previous estimate to pick the representative).", ""]
+    if notes is not None:
+        lines += [notes.read_text().rstrip(), ""]
     return "\n".join(lines)
 
 
@@ -157,8 +161,9 @@ def main(argv=None):
     p.add_argument("--run", type=Path, default=None)
     p.add_argument("--eval", type=Path, default=Path("reports/evaluation.json"))
     p.add_argument("--out", type=Path, default=Path("models/MODEL_CARD.md"))
+    p.add_argument("--notes", type=Path, default=None, help="markdown appended to the card (provenance, status)")
     a = p.parse_args(argv)
-    a.out.write_text(card(a.model, a.run, a.eval))
+    a.out.write_text(card(a.model, a.run, a.eval, a.notes))
     print(f"wrote {a.out}")
 
 

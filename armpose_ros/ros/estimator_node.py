@@ -31,6 +31,7 @@ from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
 
 from ..camera import CameraModel
 from ..estimator import Estimator, ModelError
+from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
 from ..monitor import FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window
 from ..paths import SOURCE_ROOT, data_file, share_dir
@@ -60,15 +61,16 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "sync_wait_s": (0.02, "when no encoder sample newer than an image stamp has arrived yet, wait this long (s) "
                           "for one before using the newest sample"),
     "encoder_history_s": (2.0, "seconds of joint states kept for pairing with image stamps"),
-    "warn_threshold_deg": ([3.0, 3.0, 4.0, 6.0, 6.0, 12.0], "per-joint WARN threshold of |estimate - encoder| (deg)"),
-    "error_threshold_deg": ([6.0, 6.0, 8.0, 12.0, 12.0, 25.0],
+    "warn_threshold_deg": ([6.0, 4.0, 7.0, 18.0, 12.0, 29.0], "per-joint WARN threshold of |estimate - encoder| (deg)"),
+    "error_threshold_deg": ([18.0, 8.0, 48.0, 157.0, 141.0, 148.0],
                             "per-joint ERROR threshold of |estimate - encoder| (deg)"),
     "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),
     "clear_fraction": (0.7, "hysteresis: a level clears when the discrepancy is below this fraction of its "
                             "threshold ..."),
     "clear_time_s": (1.0, "... for this long (s)"),
-    "min_confidence": (0.5, "joints whose estimate confidence is below this are not checked (OK, 'cannot be "
-                            "checked now'), never ERROR"),
+    "min_confidence": (0.99, "a threshold is checked only while the estimate's calibrated probability of an "
+                             "error below that threshold is at least this; a joint with neither threshold checkable "
+                             "reports OK, 'cannot be checked now (low confidence)', never ERROR"),
     "diagnostics_period_s": (1.0, "period of /diagnostics (s); a level change is published at once"),
     "encoder_timeout_s": (1.0, "no joint_states for this long (s): joint statuses STALE"),
     "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
@@ -98,6 +100,12 @@ def default_file(*parts: str) -> tuple[str, str]:
 
 def stamp_to_sec(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+def confidence_tolerance_deg(estimator) -> float:
+    """The angle (deg) the estimator's confidence refers to (P(|error| < it)): its fitter's, else the default."""
+    tol = getattr(getattr(estimator, "fitter", None), "angle_tolerance", DEFAULT_ANGLE_TOLERANCE)
+    return float(np.degrees(np.max(tol)))
 
 
 @dataclass
@@ -234,11 +242,13 @@ class EstimatorNode(Node):
             cfg = MonitorConfig(tuple(self.joint_names), tuple(p["warn_threshold_deg"]),
                                 tuple(p["error_threshold_deg"]), float(p["persistence_s"]),
                                 float(p["clear_fraction"]), float(p["clear_time_s"]), float(p["min_confidence"]),
-                                stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])))
+                                stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])),
+                                confidence_tolerance_deg=confidence_tolerance_deg(estimator))
             robot = getattr(estimator, "robot", None)
-            # poses the camera cannot tell apart (the spherical wrist's flip): compare the encoder with the nearer one
-            twin = robot.wrist_flip if robot is not None and getattr(robot, "has_wrist_flip", False) else None
-            self.monitor = FaultMonitor(cfg, equivalent=twin)
+            # poses a single image is read as either way (the wrist's flip, the shoulder's near-twin): compare the
+            # encoder with the nearest one
+            twins = getattr(robot, "image_twins", None)
+            self.monitor = FaultMonitor(cfg, equivalent=twins)
             self.buffer = EncoderBuffer(self.joint_names, list(p["encoder_joint_names"]),
                                         float(p["sync_tolerance_s"]), float(p["encoder_history_s"]),
                                         stale_after_s=float(p["encoder_timeout_s"]))
