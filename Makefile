@@ -1,4 +1,4 @@
-# armpose_ros: `make test` sets everything up in .venv and runs the tests.
+# armpose_ros: `make test` sets everything up in .venv and runs the tests; `make demo` runs the demo.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -9,7 +9,7 @@ export MUJOCO_GL ?= egl
 export LP_NUM_THREADS ?= 0
 export ROS_PYTHON_CHECK_FIELDS ?= 1
 
-.PHONY: setup test lint clean apt
+.PHONY: setup test demo lint clean apt
 
 setup: apt $(STAMP)
 
@@ -33,6 +33,10 @@ $(STAMP): $(PY) requirements.txt requirements-train.txt requirements-dev.txt set
 
 test: setup
 	$(PY) -m pytest -q
+
+# the bundled demo bag (rendered once into data/bags/demo) replayed through the estimator with the shipped model
+demo: setup
+	$(PY) -m training.demo
 
 lint: setup
 	$(VENV)/bin/ruff check .

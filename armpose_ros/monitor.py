@@ -52,7 +52,7 @@ class Level(IntEnum):
 
 
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
-WARN_UNCHECKED = "checked against the ERROR threshold only (too little confidence for WARN)"
+WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
 
 
 @dataclass(frozen=True)

@@ -21,16 +21,19 @@ armpose_estimator:
     sync_wait_s: 0.02                   # wait this long for an encoder sample newer than the image stamp
     encoder_history_s: 2.0
 
-    # Fault thresholds per joint (a1..a6), on |wrap(estimate - encoder)| in degrees.
-    # PROVISIONAL: to be set from the shipped model's evaluation once one ships (its
-    # suggested_thresholds: WARN = the 95th percentile of the confident estimates' errors, at least
-    # a floor, ERROR = 2 x WARN). Joint 6 is the hardest to see.
-    warn_threshold_deg: [3.0, 3.0, 4.0, 6.0, 6.0, 12.0]
-    error_threshold_deg: [6.0, 6.0, 8.0, 12.0, 12.0, 25.0]
+    # Fault thresholds per joint (a1..a6), on |wrap(estimate - encoder)| in degrees: the shipped
+    # model's evaluation (reports/evaluation.md, "Fault-monitor thresholds"): WARN = the smallest whole
+    # degree that at most 5 % of the healthy frames able to check it exceed, ERROR = the smallest above
+    # it that at most 1 % exceed. The wrist's ERROR thresholds are that wide because the model reads the
+    # wrist poorly (joints 4-6 at 23-39 deg MAE): a check there catches only gross faults.
+    warn_threshold_deg: [6.0, 4.0, 7.0, 18.0, 12.0, 29.0]
+    error_threshold_deg: [18.0, 8.0, 48.0, 157.0, 141.0, 148.0]
     persistence_s: 0.5                  # exceeded this long (image-stamp time) before a level is raised
     clear_fraction: 0.7                 # hysteresis: clears below 0.7 x threshold ...
     clear_time_s: 1.0                   # ... held this long
-    min_confidence: 0.5                 # below: "cannot be checked now (low confidence)", never ERROR
+    # A threshold is checked only while P(|estimate error| < threshold) >= min_confidence (from the
+    # calibrated confidence); a joint with neither checkable: "cannot be checked now (low confidence)".
+    min_confidence: 0.99
 
     # Diagnostics.
     diagnostics_period_s: 1.0           # and at once on every level change

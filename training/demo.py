@@ -124,7 +124,7 @@ class LiveTable:
                 name = f"{name:6s}"
             lines.append(f"  {s.name.rsplit(': ', 1)[-1]:9s} {v.get('encoder (deg)', 'nan'):>9s} "
                          f"{v.get('estimate (deg)', 'nan'):>9s} {v.get('discrepancy (deg)', 'nan'):>9s}  {name} "
-                         f"{s.message[:60]}")
+                         f"{s.message[:72]}")
         return lines
 
     def draw(self):
