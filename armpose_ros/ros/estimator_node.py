@@ -466,6 +466,8 @@ class EstimatorNode(Node):
         """Publish /diagnostics when a level changed or the period is over (in order: under the lock)."""
         now = time.monotonic()
         with self._lock:
+            if not self._running:  # destroy_node ran (or waits for this callback): the handles are going away
+                return
             statuses = self.build_statuses(now)
             levels = tuple(s.level for s in statuses)
             if levels == self._last_published_levels and now - self._last_diag_time < self._diag_period:
@@ -553,9 +555,12 @@ class EstimatorNode(Node):
 
     # --- shutdown ---------------------------------------------------------------------------
     def destroy_node(self):
+        """Stop the worker and the timer first: an executor in another thread may still be running one of our
+        callbacks (it finishes under the lock, later ones see ``_running`` false and return)."""
         with self._wake:
             self._running = False
             self._wake.notify_all()
+        self._timer.cancel()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=5.0)
         return super().destroy_node()
