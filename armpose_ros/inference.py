@@ -33,6 +33,9 @@ def _session(path: Path, threads: int):
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # no busy-waiting of the intra-op threads between runs: on 2 cores they took the core the image transport
+    # and the executor need (node at 2 threads: end to end p50 48 ms spinning, 19 ms not; 22 ms at 1 thread)
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types

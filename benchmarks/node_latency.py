@@ -258,6 +258,7 @@ def run(args) -> dict:
                     "processor": platform.processor() or platform.machine()},
         "settings": {"frames": args.frames, "warmup": args.warmup, "rate_hz": args.rate, "threads": args.threads,
                      "fit_mode": args.fit_mode, "image": "640x480 rgb8", "image_qos": args.reliability,
+                     "dds_profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"),
                      "images": args.images, "debug_subscriber": args.debug_subscriber},
         "stages_ms": stages,
         "fit_split_ms": split,
@@ -326,12 +327,15 @@ def markdown(r: dict) -> str:
 
 
 def main(argv=None) -> None:
+    from armpose_ros.dds import use_package_dds_profile
+
+    use_package_dds_profile()  # as the node's executable does; the publisher process inherits it
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=str(SHIPPED), help="ONNX model (its .json beside it)")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--rate", type=float, default=30.0)
-    ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the node's default)")
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (the node's default)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
     ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
                     help="the node's image subscription QoS (its image_reliability parameter)")

@@ -144,6 +144,9 @@ def plot(samples, path: Path):
 
 
 def main(argv=None) -> int:
+    from armpose_ros.dds import use_package_dds_profile
+
+    use_package_dds_profile()  # as the node's executable does; the node's process inherits it
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--warmup-min", type=float, default=2.0)
@@ -207,6 +210,7 @@ def main(argv=None) -> int:
                  "estimator": a.estimator, "model": str(model) if a.estimator == "model" else None,
                  "node": "in-process node" if a.in_process else "child process", "machine": platform.platform(),
                  "cpus": os.cpu_count(), "max_replay_lateness_s": round(st.max_lateness_s, 4),
+                 "dds_profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"),
                  "published": st.published},
          "analysis": analyse(samples, a.warmup_min if a.minutes > 2 * a.warmup_min else 0.0, a.minutes),
          "final": final, "samples": samples}

@@ -42,10 +42,9 @@ armpose_estimator:
     input_problem_hold_s: 5.0           # a bad input keeps the pipeline status at WARN this long
 
     # Runtime.
-    # onnxruntime intra-op threads. 1 on a 2-core machine: the image transport and the executor need
-    # the other core (run v3's two-stage model in benchmarks/node_latency.py, three runs each:
-    # end-to-end p50 34-51 ms with 1 thread, 55-59 ms with 2).
-    onnx_threads: 1
+    # onnxruntime intra-op threads; they do not busy-wait between frames (benchmarks/node_latency.py,
+    # shipped model: end-to-end p50 19 ms with 2 threads, 22 ms with 1; 48 ms with 2 spinning threads).
+    onnx_threads: 2
     fit_mode: refine                    # paper | refine
     # reliable | best_effort. A reliable subscription needs a reliable publisher (image_transport's
     # default); best_effort matches any publisher, but Fast DDS with its default configuration loses

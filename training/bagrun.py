@@ -396,12 +396,14 @@ def node_main(argv) -> int:
     import rclpy
     from rclpy.utilities import remove_ros_args
 
+    from armpose_ros.dds import use_package_dds_profile
     from armpose_ros.ros.estimator_node import EstimatorNode, spin
 
     ap = argparse.ArgumentParser(prog="python -m training.bagrun node")
     ap.add_argument("--estimator", choices=("model", "oracle"), default="model")
     ap.add_argument("--bag", default=None, help="the bag (the oracle reads its ground truth)")
     a = ap.parse_args(remove_ros_args(["x"] + list(argv))[1:])
+    use_package_dds_profile()
     rclpy.init(args=["x"] + list(argv))
     parent = os.getppid()
 

@@ -30,6 +30,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_n
 from sensor_msgs.msg import Image, JointState, PointCloud2, PointField
 
 from ..camera import CameraModel
+from ..dds import use_package_dds_profile
 from ..estimator import Estimator, ModelError
 from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
@@ -76,7 +77,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
     "input_problem_hold_s": (5.0, "an input problem (bad image, bad joint_states, ...) keeps the pipeline at "
                                   "WARN for this long (s)"),
-    "onnx_threads": (1, "onnxruntime intra-op threads (1: on 2 cores the image transport and executor need the other)"),
+    "onnx_threads": (2, "onnxruntime intra-op threads (they do not busy-wait between frames)"),
     "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
                            "least squares)"),
     "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
@@ -578,6 +579,7 @@ def spin(make_node, args=None) -> None:
     """Init rclpy (unless the caller did), build the node with ``make_node()``, spin until Ctrl-C or
     shutdown, clean up."""
     if not rclpy.ok():
+        use_package_dds_profile()  # images through shared memory, not fragmented UDP (config/fastdds.xml)
         rclpy.init(args=args)
     node = None
     # the executor first: a SIGINT while it is being constructed leaves a half-built object whose

@@ -30,6 +30,7 @@ from pathlib import Path
 import rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from ..dds import use_package_dds_profile
 from ..replay import (
     Bag,
     BagError,
@@ -317,6 +318,7 @@ def main(args=None) -> int:
     if a.info:
         print(bag.info.summary())
         return 0
+    use_package_dds_profile()  # images through shared memory, not fragmented UDP (config/fastdds.xml)
     rclpy.init(args=argv)
     node = None
     rep = None
