@@ -41,6 +41,7 @@ from enum import IntEnum
 import numpy as np
 from scipy.special import erf, erfinv
 
+from .fitting import DEFAULT_ANGLE_TOLERANCE
 from .kinematics import wrap_angle
 
 
@@ -65,7 +66,7 @@ class MonitorConfig:
     clear_time_s: float = 1.0
     min_confidence: float = 0.99  # required P(|estimate error| < threshold) to check a threshold
     stale_after_s: float = 2.0
-    confidence_tolerance_deg: float = 2.0  # the estimate's confidence is P(|error| < this)
+    confidence_tolerance_deg: float = float(np.degrees(DEFAULT_ANGLE_TOLERANCE))  # confidence = P(|error| < this)
 
     def __post_init__(self):
         n = len(self.joint_names)

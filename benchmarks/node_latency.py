@@ -335,7 +335,10 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--rate", type=float, default=30.0)
-    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (the node's default)")
+    from armpose_ros.ros.estimator_node import PARAMETERS
+
+    ap.add_argument("--threads", type=int, default=int(PARAMETERS["onnx_threads"][0]),
+                    help="onnxruntime intra-op threads (default: the node's)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
     ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
                     help="the node's image subscription QoS (its image_reliability parameter)")
