@@ -13,9 +13,10 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   ``c = P(|error| < tol)`` for a Gaussian error (``tol`` = ``confidence_tolerance_deg``,
   the fitter's 2 deg), so ``P(|error| < thr) = erf(thr / tol * erfinv(c))``: a large
   ERROR threshold can be checked on an estimate too vague for the WARN one.  A
-  joint with neither checkable reports OK, "cannot be checked now (low
-  confidence)", and never ERROR; a level already raised is kept (hidden while
-  unchecked) until the joint is checked again and clears.  Unchecked frames
+  joint with neither checkable says "cannot be checked now (low confidence)" and
+  is never raised; a level raised before stays raised (shown, with that message)
+  until the joint is checked again and clears, so an alarm does not flicker to OK
+  while the camera loses the joint for a moment.  Unchecked frames
   neither break nor reset a run above (or below) a threshold; a gap of more than
   ``persistence_s`` without a check restarts the timers;
 * **no encoder value** at an image stamp (dropout, NaN): the joint keeps its
@@ -54,6 +55,7 @@ class Level(IntEnum):
 
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
 WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
+HELD = "level held until a check clears it"
 
 
 @dataclass(frozen=True)
@@ -206,7 +208,9 @@ class FaultMonitor:
             check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
             if not (check_warn or check_error):
                 st.last_checked = t  # the joint was looked at: not stale, just not checkable
-                rep = JointReport(name, Level.OK, LOW_CONFIDENCE, discrepancy=d[j], checked=False, **common)
+                lvl = st.latched  # a raised level stays raised (never raised here) until a check clears it
+                msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"
+                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, **common)
             elif not np.isfinite(enc[j]):
                 last = st.last_checked if st.last_checked is not None else self._start
                 if t - last > cfg.stale_after_s:

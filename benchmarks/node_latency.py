@@ -150,6 +150,22 @@ def publisher_main(args) -> None:
 
 # --- the node under test --------------------------------------------------------------------
 
+def scheduling_stalls(seconds: float) -> dict:
+    """How often this machine stops a lone busy thread (no other work running): the gaps in a loop that only
+    reads the clock.  On a virtual machine these pauses (tens of ms) come from outside and put a floor under
+    any p99; they are reported beside the latency so that a reader can tell the two apart."""
+    gaps, t_end = [], time.perf_counter() + seconds
+    last = time.perf_counter()
+    while last < t_end:
+        t = time.perf_counter()
+        if t - last > 0.002:
+            gaps.append(t - last)
+        last = t
+    g = np.array(gaps) * 1e3
+    return {"seconds": seconds, "over_10ms": int((g > 10).sum()), "over_20ms": int((g > 20).sum()),
+            "over_40ms": int((g > 40).sum()), "max_ms": float(g.max()) if g.size else 0.0}
+
+
 def pct(values, q) -> float:
     return float(np.percentile(values, q)) if len(values) else float("nan")
 
@@ -248,6 +264,9 @@ def run(args) -> dict:
     # 100 frames of drift (load noise on a shared machine) and keep the tail within three periods
     period_ms = 1000.0 / args.rate
     no_backlog = bool(slope < period_ms and pct(e2e[-third:], 99) < 3 * period_ms)
+    if args.records:  # every steady-state frame, for looking into the tail
+        Path(args.records).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.records).write_text(json.dumps(recs))
     split = offline_fit_split(Path(args.model), images, args.threads, args.fit_mode)
     sent = args.frames + args.warmup
     result = {
@@ -263,7 +282,8 @@ def run(args) -> dict:
         "stages_ms": stages,
         "fit_split_ms": split,
         "node_latency_ms": {"p50": pct(inside, 50), "p99": pct(inside, 99)},
-        "end_to_end_ms": {"p50": pct(e2e, 50), "p99": pct(e2e, 99), "max": float(e2e.max())},
+        "end_to_end_ms": {"p50": pct(e2e, 50), "p99": pct(e2e, 99), "max": float(e2e.max()), "frames": int(len(e2e)),
+                          "over_p99_target": int((e2e > TARGET_P99_MS).sum())},
         "sustained": {"sent": sent, "processed": counts["processed"], "dropped_busy": counts["dropped"],
                       "lost_in_transport": sent - counts["processed"] - counts["dropped"] - counts["images_rejected"],
                       "lost_reported_by_dds": counts["lost"],
@@ -320,6 +340,16 @@ def markdown(r: dict) -> str:
         f"**{'no growing backlog' if sus['no_growing_backlog'] else 'BACKLOG GROWS'}** (criterion: trend below one "
         f"frame period per 100 frames, last-third p99 below three periods).",
         "",
+        f"Frames over {t['e2e_p99_ms']:.0f} ms end to end: {e.get('over_p99_target', '?')} of {e.get('frames', '?')}.",
+        "",
+    ]
+    st = r["machine"].get("scheduling_stalls_before_run")
+    if st:
+        lines += [f"The machine itself, just before the run: a lone thread that only reads the clock (nothing "
+                  f"else running) was stopped for more than 10 ms {st['over_10ms']} times in {st['seconds']:.0f} s, "
+                  f"more than 20 ms {st['over_20ms']} times, more than 40 ms {st['over_40ms']} times (longest "
+                  f"{st['max_ms']:.1f} ms). Pauses like these land on the pipeline too and decide the p99.", ""]
+    lines += [
         "Reproduce: `python benchmarks/node_latency.py` (see its docstring).",
         "",
     ]
@@ -346,6 +376,9 @@ def main(argv=None) -> None:
                     help="rendered (default: 16 renders of the arm, cached under data/bench/), noise, or a glob of "
                          "640x480 images to cycle")
     ap.add_argument("--debug-subscriber", action="store_true", help="also subscribe ~/debug_image and ~/points")
+    ap.add_argument("--stall-probe-s", type=float, default=10.0,
+                    help="seconds of measuring the machine's own scheduling stalls before the run (0: skip)")
+    ap.add_argument("--records", default=None, help="also write every steady-state frame's timings to this JSON file")
     ap.add_argument("--out", default=None, help="output folder (default benchmarks/results, shipped model only)")
     ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -361,7 +394,9 @@ def main(argv=None) -> None:
     out = Path(args.out) if args.out else ROOT / "benchmarks" / "results"
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    stalls = scheduling_stalls(args.stall_probe_s) if args.stall_probe_s > 0 else None
     result = run(args)
+    result["machine"]["scheduling_stalls_before_run"] = stalls
     out.mkdir(parents=True, exist_ok=True)
     (out / "node_latency.json").write_text(json.dumps(result, indent=1) + "\n")
     (out / "node_latency.md").write_text(markdown(result))

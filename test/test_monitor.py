@@ -350,3 +350,33 @@ def test_short_unconfident_gaps_pause_the_persistence_long_ones_restart_it():
     ts, lv = run(monitor(), 2.0, enc, confidence=gappy(0.6))  # longer than the persistence: start over at 0.9 s
     t_err = first(ts, lv[:, 1] == Level.ERROR)
     assert 0.9 + 0.5 - DT <= t_err <= 0.9 + 0.5 + 2 * DT
+
+
+def test_a_raised_level_is_held_while_the_joint_cannot_be_checked():
+    """An ERROR raised on a confident joint stays ERROR (saying it cannot be checked now) while the camera loses
+    the joint, instead of flickering to OK, and clears only once checked frames agree again."""
+    from armpose_ros.monitor import HELD
+
+    mon = monitor()
+
+    def enc(t):
+        q = motion(t)
+        if t < 2.0:
+            q[1] += np.radians(10.0)  # a2 off by 10 deg until t = 2, then healthy
+        return q
+
+    def conf(t):
+        c = np.ones(6)
+        c[1] = 0.05 if 1.5 <= t < 3.0 else 1.0  # a2 not checkable from 1.5 to 3 s
+        return c
+
+    ts = np.arange(0.0, 5.0, DT)
+    reps = [mon.update(t, motion(t), conf(t), enc(t))[1] for t in ts]
+    lv = np.array([r.level for r in reps])
+    assert first(ts, lv == Level.ERROR) <= 0.5 + 2 * DT
+    gap = [r for r, t in zip(reps, ts, strict=True) if 1.5 <= t < 3.0]
+    assert all(r.level == Level.ERROR and not r.checked and LOW_CONFIDENCE in r.message and HELD in r.message
+               for r in gap)
+    t_ok = first(ts, (ts > 1.0) & (lv == Level.OK))  # checked again from 3 s, agreeing: clears after clear_time_s
+    assert 3.0 + 1.0 <= t_ok <= 3.0 + 1.0 + 2 * DT
+    assert reps[-1].message == "encoder agrees with the camera"

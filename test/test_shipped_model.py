@@ -41,6 +41,16 @@ def test_quick_evaluation_through_the_runtime_path(tmp_path):
     m = r["modes"]["refine"]
     assert max(m["random_median_deg"][:3]) < 15.0, m["random_median_deg"]
     assert max(m["sweep_median_deg"][:3]) < 15.0, m["sweep_median_deg"]
+    # with and without the tool: the trained tool's row is the random set's first images; the other is a new set
+    tl = r["tools"]
+    assert tl["trained_with"] == "gripper" and set(tl["sets"]) == {"gripper", "none"}
+    assert tl["sets"]["none"]["images"] == tl["sets"]["gripper"]["images"] == 24 // 3
+    raw = np.load(tmp_path / "evaluation_raw.npz")
+    from training.evaluate import angle_errors
+
+    e = angle_errors(raw["rand_q_refine"][:8], raw["rand_q_true"][:8])
+    assert np.allclose(tl["sets"]["gripper"]["random_median_deg"], np.median(e, 0))
+    assert "## With and without the tool" in (tmp_path / "evaluation.md").read_text()
 
 
 def test_mismatched_model_files_fail_clearly(tmp_path):

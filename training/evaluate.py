@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 from armpose_ros.fitting import PoseFitter  # noqa: E402
 from armpose_ros.inference import PerspectiveGeneratorRuntime  # noqa: E402
 from armpose_ros.kinematics import wrap_angle  # noqa: E402
+from armpose_ros.tool import TOOLS  # noqa: E402
 
 from .calibrate import error_over_sigma  # noqa: E402
 
@@ -296,6 +297,15 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     sweep = run_set(runtime, fitters, renderer, np.arange(len(q_sweep)) + 10_000_000, q_sweep, progress=progress)
     rand = run_set(runtime, fitters, renderer, np.arange(n_random), None, progress=progress)
     renderer.close()
+    # with and without the tool: the first images of the random set again, each other tool on the flange
+    # (same seeds, so the same poses and scenes where the tool's pose checker allows them)
+    n_tool = max(1, n_random // 3)
+    other_tools = {}
+    for other in TOOLS:
+        if other != tool:
+            r_other = TestRenderer(other, seed)
+            other_tools[other] = run_set(runtime, fitters, r_other, np.arange(n_tool), None, progress=progress)
+            r_other.close()
 
     report = {"model": model_path.name, "tool": tool, "keypoints": len(kp), "quick": quick, "seed": seed,
               "n_sweep": int(len(q_sweep)), "n_random": int(n_random), "sweep_step_deg": sweep_step,
@@ -348,6 +358,9 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             **add_metrics(md.robot, kp.P_initial, kp.labels, rand["q"][m], rand["q_true"]),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
         }
+    report["tools"] = {"mode": "refine", "trained_with": tool, "images": n_tool,
+                       "sets": {t: tool_summary(md, _head(s, n_tool), "refine")
+                                for t, s in {tool: rand, **other_tools}.items()}}
     e_mon = monitor_errors(md.robot, rand["q"]["refine"], rand["q_true"])
     report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon, rand["confidence"]["refine"])}
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
@@ -363,6 +376,28 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
                         **{f"rand_q_{m}": rand["q"][m] for m in MODES},
                         **{f"rand_confidence_{m}": rand["confidence"][m] for m in MODES})
     return report
+
+
+def _head(s: dict, n: int) -> dict:
+    """The first ``n`` images of a :func:`run_set` result (timings dropped)."""
+    return {"q_true": s["q_true"][:n], "visibility": s["visibility"][:n],
+            **{k: {m: a[:n] for m, a in s[k].items()} for k in ("q", "confidence", "sigma_q")}}
+
+
+def tool_summary(md, s: dict, mode: str) -> dict:
+    """Per-joint errors of one set in one fit mode (for the with / without the tool comparison)."""
+    kp = md.keypoints
+    e = angle_errors(s["q"][mode], s["q_true"])
+    e_tw = twin_resolved_errors(md.robot, s["q"][mode], s["q_true"])
+    vis90 = s["visibility"][:, 1:7] >= 0.9
+    return {"images": int(len(e)), "random_rmse_deg": np.sqrt((e ** 2).mean(0)).tolist(),
+            "random_median_deg": np.median(e, 0).tolist(),
+            "random_rmse_twin_resolved_deg": np.sqrt((e_tw ** 2).mean(0)).tolist(),
+            "random_mae_twin_resolved_deg": e_tw.mean(0).tolist(),
+            "gt90_rmse_twin_resolved_deg": [float(np.sqrt(np.mean(e_tw[vis90[:, j], j] ** 2)))
+                                            if vis90[:, j].any() else None for j in range(e.shape[1])],
+            "confidence_mean": s["confidence"][mode].mean(0).tolist(),
+            **add_metrics(md.robot, kp.P_initial, kp.labels, s["q"][mode], s["q_true"])}
 
 
 def plot_fig9(sweep: dict, j_sweep: np.ndarray, png: Path) -> None:
@@ -445,6 +480,21 @@ def markdown(r: dict) -> str:
     for m in MODES:
         mm = r["modes"][m]
         lines.append(f"| {m} | {mm['ADD_mean_mm']:.1f} | {mm['ADD_median_mm']:.1f} | {mm['ADD_AUC_0_100mm']:.3f} |")
+    tl = r.get("tools")
+    if tl:
+        lines += ["", f"## With and without the tool ({tl['mode']})", "",
+                  f"The model was trained with the tool `{tl['trained_with']}`. The first {tl['images']} random "
+                  "images again (same seeds: the same poses and scenes where the tool allows them), rendered with "
+                  "each tool on the flange; joint angle errors in deg, wrist twin resolved unless said.", "",
+                  "| tool | images | row | A1 | A2 | A3 | A4 | A5 | A6 | ADD mean (mm) |",
+                  "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, t in tl["sets"].items():
+            label = f"`{name}`" + (" (trained)" if name == tl["trained_with"] else "")
+            for row, key in (("RMSE", "random_rmse_twin_resolved_deg"), ("MAE", "random_mae_twin_resolved_deg"),
+                             ("RMSE, link visibility > 90 %", "gt90_rmse_twin_resolved_deg"),
+                             ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")):
+                lines.append(f"| {label} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
+                             + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |"))
     th = r.get("suggested_thresholds")
     if th:
         lines += ["", "## Fault-monitor thresholds derived from this evaluation", "", th["rule"] + ":", "",

@@ -144,7 +144,17 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
             lines.append(f"| {m} | random RMSE, wrist twin resolved (deg) | "
                          + " | ".join(f"{v:.2f}" for v in r["random_rmse_twin_resolved_deg"]) + " |")
     ref = ev["modes"].get("refine", next(iter(ev["modes"].values())))
-    lines += ["", f"ADD (refine): mean {ref['ADD_mean_mm']:.1f} mm, AUC 0-100 mm {ref['ADD_AUC_0_100mm']:.3f}.", "",
+    lines += ["", f"ADD (refine): mean {ref['ADD_mean_mm']:.1f} mm, AUC 0-100 mm {ref['ADD_AUC_0_100mm']:.3f}."]
+    tl = ev.get("tools")
+    if tl:  # the same images with another tool on the flange
+        lines += ["", f"With and without the tool ({tl['mode']}, the first {tl['images']} random images rendered "
+                  "again with each tool; RMSE in deg, wrist twin resolved):", "",
+                  "| tool | A1 | A2 | A3 | A4 | A5 | A6 | ADD mean (mm) |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, t in tl["sets"].items():
+            lines.append(f"| `{name}`{' (trained)' if name == tl['trained_with'] else ''} | "
+                         + " | ".join(f"{v:.2f}" for v in t["random_rmse_twin_resolved_deg"])
+                         + f" | {t['ADD_mean_mm']:.1f} |")
+    lines += ["",
               "## Limits", "",
               "- Trained for this camera placement only; a new placement needs new data and training.",
               "- Synthetic data only: not yet validated on real images.",

@@ -71,7 +71,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "clear_time_s": (1.0, "... for this long (s)"),
     "min_confidence": (0.99, "a threshold is checked only while the estimate's calibrated probability of an "
                              "error below that threshold is at least this; a joint with neither threshold checkable "
-                             "reports OK, 'cannot be checked now (low confidence)', never ERROR"),
+                             "says 'cannot be checked now (low confidence)' and is never raised (a level raised "
+                             "before is held until a check clears it)"),
     "diagnostics_period_s": (1.0, "period of /diagnostics (s); a level change is published at once"),
     "encoder_timeout_s": (1.0, "no joint_states for this long (s): joint statuses STALE"),
     "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
