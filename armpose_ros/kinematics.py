@@ -55,6 +55,9 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+TWIN_LIMIT_TOLERANCE = float(np.radians(10.0))  # an image twin this far outside a joint limit is put on it
+
+
 @dataclass(frozen=True)
 class Joint:
     """One URDF joint: ``T_parent_child(q) = T_origin @ Rot(axis, q)``."""
@@ -230,12 +233,15 @@ class RobotModel:
             tw.append(self.wrist_flip(tw[1]))
         return [t for t in tw if t is not None]
 
-    def _into_limits(self, f: np.ndarray, joints) -> np.ndarray | None:
+    def _into_limits(self, f: np.ndarray, joints, tolerance: float = TWIN_LIMIT_TOLERANCE) -> np.ndarray | None:
+        """The twin's angles brought into the limits by whole turns; one at most ``tolerance`` outside is put
+        on the limit (the twin of an estimate near a limit lands outside by the estimate's error); else None."""
         two_pi = 2.0 * np.pi
         for j in joints:
+            lo, hi = self.lower[j] - tolerance, self.upper[j] + tolerance
             for k in (0, -1, 1, -2, 2):
-                if self.lower[j] <= f[j] + k * two_pi <= self.upper[j]:
-                    f[j] += k * two_pi
+                if lo <= f[j] + k * two_pi <= hi:
+                    f[j] = np.clip(f[j] + k * two_pi, self.lower[j], self.upper[j])
                     break
             else:
                 return None

@@ -246,8 +246,11 @@ def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.
     """Of the estimate (dof,) and its image twins (``equivalent(est)``) the one nearest the encoder (dof,),
     and its per-joint discrepancies ``|wrap(twin - encoder)|``.
 
-    The largest discrepancy over the joints that some twin changes (and that have an encoder value) decides,
-    so a fault on another joint does not sway the choice."""
+    The sum of the discrepancies over the joints that some twin changes (and that have an encoder value)
+    decides: a fault on another joint adds the same to every candidate, and a twin moves the joints it
+    changes by tens of degrees, so a fault on one of them does not make the twin nearer.  (Not the largest
+    discrepancy: a wrist read badly would then decide, equal for the estimate and its shoulder twin, and a
+    shoulder twin would be missed.)"""
     d = np.abs(wrap_angle(est - enc))
     if equivalent is None or not np.isfinite(enc).any() or not np.all(np.isfinite(est)):
         return est, d
@@ -265,7 +268,7 @@ def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.
     best, best_d = est, d
     for tw in twins:
         dt = np.abs(wrap_angle(tw - enc))
-        if dt[moved].max() < best_d[moved].max():
+        if dt[moved].sum() < best_d[moved].sum():
             best, best_d = tw, dt
     return best, best_d
 

@@ -27,7 +27,7 @@ import argparse
 import json
 import math
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -237,17 +237,26 @@ def score_bag(bag, recording, *, recovery_s: float = 3.0, warmup_s: float = 1.0,
     sj = recording / "session.json"
     if sj.is_file():
         session = json.loads(sj.read_text())
+    topics = gt["topics"]
+    truth, enc = read_joint_states(bag, topics["ground_truth"]), read_joint_states(bag, topics["joint_states"])
+    est, ds = read_joint_states(recording, ESTIMATE_TOPIC), read_diagnostics(recording, session.get("hardware_id"))
+    return score_series(gt, truth, enc, est, ds, name=name or gt.get("scenario", bag.name), session=session,
+                        recovery_s=recovery_s, warmup_s=warmup_s, grace_s=grace_s, out_dir=out_dir, plots=plots)
+
+
+def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, session: dict | None = None,
+                 recovery_s: float = 3.0, warmup_s: float = 1.0, grace_s: float = 1.0, out_dir=None,
+                 plots: bool = True) -> BagScore:
+    """:func:`score_bag` on series already read: ``truth``, ``enc``, ``est`` are (t, q) with t in s on the
+    recording's clock, ``ds`` the statuses on the same clock (e.g. made offline by running the
+    :class:`~armpose_ros.monitor.FaultMonitor` on recorded estimates, to compare monitor settings)."""
     t0 = float(gt["start_time"])
     dur = float(gt["duration"])
-    topics = gt["topics"]
-    t_true, q_true = read_joint_states(bag, topics["ground_truth"])
-    t_enc, q_enc = read_joint_states(bag, topics["joint_states"])
-    t_est, q_est = read_joint_states(recording, ESTIMATE_TOPIC)
-    ds = read_diagnostics(recording, session.get("hardware_id"))
     rel = lambda t: np.asarray(t, float) - t0  # noqa: E731
-    ds.t = rel(ds.t)
+    ds = replace(ds, t=rel(ds.t))
+    (t_true, q_true), (t_enc, q_enc), (t_est, q_est) = truth, enc, est
     t_true, t_enc, t_est = rel(t_true), rel(t_enc), rel(t_est)
-    sc = BagScore(name or gt.get("scenario", bag.name), dur, session=session)
+    sc = BagScore(name, dur, session=session or {})
     warn, err = ds.warn_deg, ds.error_deg
 
     # --- faults

@@ -143,11 +143,14 @@ def run(args) -> int:
             print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
             pairs.append((truth, rec))
             continue
-        for p in (bag, truth, rec):
+        kept_bag = args.reuse_bags and (bag / "faults.json").is_file() and \
+            json.loads((bag / "faults.json").read_text()).get("scenario_hash") == sc.hash()
+        for p in (truth, rec) if kept_bag else (bag, truth, rec):
             if p.exists():
                 shutil.rmtree(p)
         t = time.time()
-        build_bag(sc, bag, workers=args.workers, progress=False)
+        if not kept_bag:
+            build_bag(sc, bag, workers=args.workers, progress=False)
         t_render = time.time() - t
         t = time.time()
         res = run_session(bag, rec, estimator=args.estimator, model_path=model if args.estimator == "model" else None,
@@ -167,7 +170,8 @@ def run(args) -> int:
                 "faults_per_kind": args.faults_per_kind, "healthy_min_target": args.healthy_min,
                 "bag_length_s": args.bag_length, "estimator": args.estimator,
                 "model": str(model) if args.estimator == "model" else None, "replay_rate": 1.0,
-                "node": "child process" if args.node_process else "in-process", "machine": platform.platform(),
+                "node": "child process" if args.node_process else "in-process",
+                "bags_reused": bool(args.reuse_bags), "machine": platform.platform(),
                 "cpus": os.cpu_count(), "wall_min": round((time.time() - t0) / 60, 2)}
     out.mkdir(parents=True, exist_ok=True)
     # the committed result: the JSON and markdown, plus the first bag's plots next to them
@@ -203,6 +207,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="results folder (default: benchmarks/results, shipped model only)")
     ap.add_argument("--keep-bags", action="store_true", help="keep the rendered image bags")
     ap.add_argument("--restart", action="store_true", help="replay bags that were replayed already")
+    ap.add_argument("--reuse-bags", action="store_true",
+                    help="with --restart: replay the image bags kept by an earlier --keep-bags run (same plan) "
+                         "instead of rendering them again")
     ap.add_argument("--quick", action="store_true", help="one 20 s bag with one fault of each kind (smoke test)")
     ap.add_argument("--blank-images", action="store_true", help="grey frames instead of rendering (with --estimator "
                                                                  "oracle: a fast check of the harness)")

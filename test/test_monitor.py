@@ -380,3 +380,21 @@ def test_a_raised_level_is_held_while_the_joint_cannot_be_checked():
     t_ok = first(ts, (ts > 1.0) & (lv == Level.OK))  # checked again from 3 s, agreeing: clears after clear_time_s
     assert 3.0 + 1.0 <= t_ok <= 3.0 + 1.0 + 2 * DT
     assert reps[-1].message == "encoder agrees with the camera"
+
+
+def test_the_twin_is_found_with_the_wrist_read_badly_and_near_a_limit():
+    """Seen in the long fault-detection run: the arm's shoulder twin read (joint 2 at its -190 deg limit, so the
+    estimate's twin lands a few degrees outside it) with the wrist far off.  The shoulder twin is still the nearer
+    reading: the sum of the discrepancies decides (the largest was the wrist's, the same for both), and a twin a
+    little outside a limit is put on it rather than dropped."""
+    from armpose_ros.monitor import nearest_twin
+    from training.robot_mesh import kr6
+
+    robot = kr6("gripper")[0].model
+    enc = np.radians([133.4, -190.0, 97.8, 60.9, -91.4, 73.3])
+    est = np.radians([-46.8, 12.8, -90.3, -90.7, -95.7, 56.0])  # the twin of enc, 3-8 deg off; the wrist not
+    tw = robot.shoulder_twin(est)
+    assert tw is not None and robot.in_limits(tw) and np.isclose(np.degrees(tw[1]), -190.0)
+    chosen, d = nearest_twin(est, enc, robot.image_twins)
+    assert np.degrees(d[:3]).max() < 10.0, np.degrees(d)
+    assert robot.shoulder_twin(np.radians([-20.0, 30.0, 0.0, 0.0, 0.0, 0.0])) is None  # joint 2 -210: no twin
