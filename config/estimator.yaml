@@ -26,6 +26,9 @@ armpose_estimator:
     # degree that at most 5 % of the healthy frames able to check it exceed, ERROR = the smallest above
     # it that at most 1 % exceed. The wrist's ERROR thresholds are that wide because the model reads the
     # wrist poorly (joints 4-6 at 23-39 deg MAE): a check there catches only gross faults.
+    # A quieter set tuned on healthy bags by false alarms over time (reports/monitor_tuning.md):
+    # warn [7, 10, 60, 179, 90, 100], error [10, 14, 82, 180, 125, 138]: fewer false alarms, fewer
+    # faults found (a 10 deg offset on joint 2 stays below ERROR).
     warn_threshold_deg: [6.0, 4.0, 7.0, 18.0, 12.0, 29.0]
     error_threshold_deg: [18.0, 8.0, 48.0, 157.0, 141.0, 148.0]
     persistence_s: 0.5                  # exceeded this long (image-stamp time) before a level is raised
