@@ -33,69 +33,12 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results"
-KINDS = ("offset", "drift", "stuck", "noise", "dropout")
-DURATION = {"offset": 3.0, "drift": 5.0, "stuck": 4.0, "noise": 3.0, "dropout": 2.5}
 
-
-def fault_list(rng: np.random.Generator, per_kind: int) -> list[dict]:
-    """``per_kind`` faults of every kind, shuffled (joint, size, duration)."""
-    faults = []
-    offsets = [(j, s) for j in (1, 2, 3) for s in (5.0, 7.0, 10.0, 15.0)] + \
-              [(j, s) for j in (4, 5) for s in (10.0, 15.0, 20.0)] + [(6, 25.0), (6, 40.0)]
-    for k in range(per_kind):
-        j, s = offsets[k % len(offsets)]
-        faults.append({"kind": "offset", "joint": j, "size": float(s * rng.choice([-1, 1]))})
-        faults.append({"kind": "drift", "joint": int(rng.integers(1, 6)),
-                       "size": float(rng.uniform(2.0, 5.0) * rng.choice([-1, 1]))})
-        faults.append({"kind": "stuck", "joint": int(rng.integers(1, 6))})
-        faults.append({"kind": "noise", "joint": int(rng.integers(1, 7)), "size": float(rng.uniform(8.0, 20.0))})
-        faults.append({"kind": "dropout"} if k % 2 == 0 else {"kind": "dropout", "joint": int(rng.integers(1, 7))})
-    order = rng.permutation(len(faults))
-    return [faults[i] for i in order]
-
-
-def plan(seed: int, per_kind: int, healthy_min: float, bag_length: float, recovery_s: float = 3.0,
-         warmup_s: float = 3.0) -> list[dict]:
-    """Scenario dicts (training.scenario) for the whole run."""
-    rng = np.random.default_rng(seed)
-    faults = fault_list(rng, per_kind)
-    gap = max(5.0, healthy_min * 60.0 / len(faults) * 1.1)  # healthy seconds before each fault (10 % margin)
-    bags, cur, t, k = [], None, 0.0, 0
-    while k < len(faults) or cur is not None:
-        if cur is None:
-            n = len(bags)
-            traj = {"kind": "pick_and_place"} if n % 4 == 3 else {"kind": "smooth", "speed_fraction": 0.25}
-            cur = {"name": f"fd_{seed}_{n:02d}", "seed": seed * 1000 + n, "compression": "zstd",
-                   "trajectory": traj, "faults": [], "occlusions": []}
-            t = warmup_s
-        if k >= len(faults):
-            cur["duration"] = round(t + gap, 2)  # a healthy tail
-            bags.append(cur)
-            cur = None
-            continue
-        f = dict(faults[k])
-        d = DURATION[f["kind"]]
-        g = float(rng.uniform(0.8, 1.2) * gap)
-        if t + g + d + recovery_s > bag_length and cur["faults"]:
-            cur["duration"] = round(t + 1.0, 2)
-            bags.append(cur)
-            cur = None
-            continue
-        if len(cur["faults"]) % 3 == 1 and g > 4.0:  # an occluded wrist in the middle of some healthy stretches
-            a = t + g / 2 - 1.0
-            cur["occlusions"].append({"start": round(a, 2), "end": round(a + 2.0, 2), "target": "wrist"})
-        f["start"] = round(t + g, 2)
-        f["end"] = round(t + g + d, 2)
-        cur["faults"].append(f)
-        t = f["end"] + recovery_s
-        k += 1
-    return bags
+from training.scenario import KINDS, plan  # noqa: E402  (the run's plan)
 
 
 def run(args) -> int:

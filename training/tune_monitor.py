@@ -45,10 +45,7 @@ ENCODER_TIMEOUT_S = 1.0  # the node's encoder_timeout_s: no joint_states this lo
 
 def make_bags(n: int, plan_seed: int, work: Path, workers: int = 2) -> list[Path]:
     """``n`` healthy bags: the fault-detection plan for ``plan_seed`` without its faults."""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from fault_detection import plan
-
-    from .scenario import build_bag, load_scenario
+    from .scenario import build_bag, load_scenario, plan
 
     out = []
     for d in plan(plan_seed, 20, 10.0, 120.0)[:n]:
@@ -59,6 +56,9 @@ def make_bags(n: int, plan_seed: int, work: Path, workers: int = 2) -> list[Path
             print(f"rendered {bag} ({d['duration']:.0f} s)", flush=True)
         out.append(bag)
     return out
+
+
+_ESTIMATORS: dict = {}
 
 
 def estimate_bag(bag: Path, model: Path, cache: Path, threads: int = 2) -> dict:
@@ -72,7 +72,11 @@ def estimate_bag(bag: Path, model: Path, cache: Path, threads: int = 2) -> dict:
     from armpose_ros.image_decode import decode_msg
     from armpose_ros.replay import Bag, typestore
 
-    est = Estimator.load(model, threads=threads)
+    key = (str(model), threads)
+    if key not in _ESTIMATORS:
+        _ESTIMATORS[key] = Estimator.load(model, threads=threads)
+    est = _ESTIMATORS[key]
+    est.reset()  # tracking starts afresh in every bag, as a node started for it
     ts = typestore()
     topic = load_ground_truth(bag)["topics"]["image"]
     S, Q, C = [], [], []
