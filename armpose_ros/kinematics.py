@@ -204,7 +204,8 @@ class RobotModel:
     def wrist_flip(self, q) -> np.ndarray | None:
         """The spherical wrist's twin of q: (q4 + pi, -q5, q6 + pi), which puts the flange and the tool exactly
         where q does (and moves links 4-5 by a few mm on the KR 6), so a camera cannot tell the two apart.
-        The angles are brought into the limits; None when the robot has no such wrist or the twin is outside."""
+        The angles are brought into the limits; None when the robot has no such wrist or the twin is more than
+        ``TWIN_LIMIT_TOLERANCE`` outside (within it: put on the limit)."""
         if not self.has_wrist_flip:
             return None
         return self._into_limits(self._flip_mod(np.asarray(q, dtype=float).reshape(self.dof)),
@@ -216,7 +217,8 @@ class RobotModel:
         Not an exact twin: on the KR 6 it moves the arm's link origins by 50-133 mm (the shoulder offset, and
         every link shows its other side), but a single image with link 1 hidden and the arm seen side-on is
         read either way (the evaluation's joint-1 half turns are all of this form).  Angles brought into the
-        limits; None for an arm without a spherical wrist (not this kind of arm) or when the twin is outside."""
+        limits (up to ``TWIN_LIMIT_TOLERANCE`` outside: put on the limit); None for an arm without a spherical
+        wrist (not this kind of arm) or when the twin is further outside."""
         if not (self.has_wrist_flip and self.dof == 6):
             return None
         f = np.asarray(q, dtype=float).reshape(self.dof).copy()

@@ -26,6 +26,9 @@ armpose_estimator:
     # degree that at most 5 % of the healthy frames able to check it exceed, ERROR = the smallest above
     # it that at most 1 % exceed. The wrist's ERROR thresholds are that wide because the model reads the
     # wrist poorly (joints 4-6 at 23-39 deg MAE): a check there catches only gross faults.
+    # (The evaluation run after this session's image-twin fixes suggests WARN [6, 4, 7, 20, 12, 27],
+    # ERROR [16, 8, 37, 169, 68, 100]; replayed offline on the long run's estimates they give 21 false
+    # alarms, 9 at ERROR, against 22 and 7 for these, so these stay.)
     # A quieter set tuned on healthy bags by false alarms over time (reports/monitor_tuning.md):
     # warn [7, 10, 60, 179, 90, 100], error [10, 14, 82, 180, 125, 138]: fewer false alarms, fewer
     # faults found (a 10 deg offset on joint 2 stays below ERROR).
