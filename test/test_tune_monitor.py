@@ -55,3 +55,17 @@ def test_thresholds_are_the_smallest_within_the_budget_for_every_larger_one():
     assert error[0] == 20.0  # above WARN and no false ERROR from there on
     assert warn[1] == 90.0 and error[1] == 180.0  # no usable check
     assert warn[2] == 2.0 and error[2] == 3.0  # no alarms at all: the floor, and the next step
+
+
+def test_the_quiet_params_file_is_the_tuning_reports_set_and_a_valid_monitor_config():
+    import json
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).resolve().parent.parent
+    p = yaml.safe_load((root / "config" / "monitor_quiet.yaml").read_text())["armpose_estimator"]["ros__parameters"]
+    r = json.loads((root / "reports" / "monitor_tuning.json").read_text())
+    assert p["warn_threshold_deg"] == r["warn_threshold_deg"] and p["error_threshold_deg"] == r["error_threshold_deg"]
+    MonitorConfig(J, tuple(p["warn_threshold_deg"]), tuple(p["error_threshold_deg"]))  # raises when invalid
+    assert set(p) == {"warn_threshold_deg", "error_threshold_deg"}  # it overrides the thresholds only
