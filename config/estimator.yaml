@@ -29,9 +29,8 @@ armpose_estimator:
     # (The evaluation run after this session's image-twin fixes suggests WARN [6, 4, 7, 20, 12, 27],
     # ERROR [16, 8, 37, 169, 68, 100]; replayed offline on the long run's estimates they give 21 false
     # alarms, 9 at ERROR, against 22 and 7 for these, so these stay.)
-    # A quieter set tuned on healthy bags by false alarms over time (reports/monitor_tuning.md):
-    # warn [7, 10, 60, 179, 90, 100], error [10, 14, 82, 180, 125, 138]: fewer false alarms, fewer
-    # faults found (a 10 deg offset on joint 2 stays below ERROR).
+    # A quiet set tuned on healthy bags by false alarms over time (reports/monitor_tuning.md,
+    # config/monitor_quiet.yaml): few false alarms, and almost no fault found with this model.
     warn_threshold_deg: [6.0, 4.0, 7.0, 18.0, 12.0, 29.0]
     error_threshold_deg: [18.0, 8.0, 48.0, 157.0, 141.0, 148.0]
     persistence_s: 0.5                  # exceeded this long (image-stamp time) before a level is raised

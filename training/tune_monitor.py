@@ -13,7 +13,7 @@ stretches (as ``armpose_ros.score`` counts them), and picks per joint
 * **ERROR**: the smallest threshold above WARN with no false ERROR on the tuning bags, times
   ``--error-margin`` (the tuning bags are a sample: a little headroom), at most 180 deg.
 
-    python -m training.tune_monitor --make-bags 5        # render 5 healthy bags (about 10 min of motion)
+    python -m training.tune_monitor --make-bags 10       # render 10 healthy bags (about 19 min of motion)
     python -m training.tune_monitor                      # -> reports/monitor_tuning.{md,json}
 
 The bags are the long fault-detection run's plan for another seed (``--plan-seed``, 1; the run
@@ -286,7 +286,8 @@ def markdown(r: dict) -> str:
             lines.append(f"| {name} | {_list(x['warn_deg'])} | {_list(x['error_deg'])} | {x['false_alarms']} "
                          f"({x['false_alarms_per_min']:.2f}) | {x['false_errors']} | {x['offsets_in_time']} of "
                          f"{x['offsets_required']} | " + ", ".join(f"{k} {v}" for k, v in x["detected"].items()) + " |")
-    lines += ["", "Reproduce: `python -m training.tune_monitor --make-bags 5` (see its docstring).", ""]
+    lines += ["", "Reproduce: `python -m training.tune_monitor --make-bags 10 --check data/fault_detection/bags/*` "
+              "(see its docstring).", ""]
     return "\n".join(lines)
 
 
