@@ -160,6 +160,24 @@ class _Joint:
     def latched(self) -> Level:
         return Level.ERROR if self.error.active else Level.WARN if self.warn.active else Level.OK
 
+    def judge(self, t: float, d: float, check_warn: bool, check_error: bool, has_encoder: bool, start: float,
+              warn: float, error: float, cfg: MonitorConfig) -> tuple[Level, str]:
+        """One frame of this joint: its level and why (``unchecked``, ``stale``, ``no_encoder`` or ``checked``).
+        The one place of the rules; :meth:`FaultMonitor.update` words the messages, ``training.tune_monitor``
+        replays it joint by joint."""
+        if not (check_warn or check_error):
+            self.last_checked = t  # the joint was looked at: not stale, just not checkable
+            return self.latched, "unchecked"  # a raised level stays raised (never raised here) until a check clears it
+        if not has_encoder:
+            last = self.last_checked if self.last_checked is not None else start
+            return (Level.STALE, "stale") if t - last > cfg.stale_after_s else (self.latched, "no_encoder")
+        if check_warn:
+            self.warn.step(t, d, warn, cfg)
+        if check_error:
+            self.error.step(t, d, error, cfg)
+        self.last_checked = t
+        return self.latched, "checked"
+
 
 class FaultMonitor:
     def __init__(self, config: MonitorConfig, equivalent=None):
@@ -206,27 +224,19 @@ class FaultMonitor:
             st = self._joints[j]
             common = dict(encoder=enc[j], estimate=est[j], confidence=conf[j], warn=self.warn[j], error=self.error[j])
             check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
-            if not (check_warn or check_error):
-                st.last_checked = t  # the joint was looked at: not stale, just not checkable
-                lvl = st.latched  # a raised level stays raised (never raised here) until a check clears it
+            lvl, why = st.judge(t, d[j], check_warn, check_error, bool(np.isfinite(enc[j])), self._start,
+                                self.warn[j], self.error[j], cfg)
+            if why == "unchecked":
                 msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, **common)
-            elif not np.isfinite(enc[j]):
+            elif why == "stale":
                 last = st.last_checked if st.last_checked is not None else self._start
-                if t - last > cfg.stale_after_s:
-                    rep = JointReport(name, Level.STALE, f"no encoder value for {t - last:.1f} s (not compared)",
-                                      checked=False, **common)
-                else:
-                    lvl = st.latched
-                    rep = JointReport(name, lvl, _message(lvl) + "; no encoder value at this image (not compared)",
-                                      checked=False, **common)
+                rep = JointReport(name, lvl, f"no encoder value for {t - last:.1f} s (not compared)", checked=False,
+                                  **common)
+            elif why == "no_encoder":
+                rep = JointReport(name, lvl, _message(lvl) + "; no encoder value at this image (not compared)",
+                                  checked=False, **common)
             else:
-                if check_warn:
-                    st.warn.step(t, d[j], self.warn[j], cfg)
-                if check_error:
-                    st.error.step(t, d[j], self.error[j], cfg)
-                st.last_checked = t
-                lvl = st.latched
                 msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, **common)
             st.report = rep

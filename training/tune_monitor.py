@@ -134,8 +134,8 @@ class Recording:
             self.est[k], self.disc[k] = nearest_twin(self.q[k], self.encoder[k], equivalent)
 
     def levels(self, cfg: MonitorConfig) -> np.ndarray:
-        """(n, dof) levels the monitor reports, joint by joint (the FaultMonitor's latches and rules; the twin
-        choice is made once above).  ``tune_monitor`` checks this against the FaultMonitor itself."""
+        """(n, dof) levels the monitor reports, joint by joint (the FaultMonitor's own rules, ``_Joint.judge``; the
+        twin choice is made once above).  ``tune_monitor`` checks this against the FaultMonitor itself."""
         n, dof = self.q.shape
         warn_ok = cfg.checkable(self.conf, np.asarray(cfg.warn_deg)[None])
         error_ok = cfg.checkable(self.conf, np.asarray(cfg.error_deg)[None])
@@ -146,20 +146,8 @@ class Recording:
             st = _Joint()
             for k in range(n):
                 t = float(self.stamp[k])
-                cw, ce = warn_ok[k, j], error_ok[k, j]
-                if not (cw or ce):
-                    st.last_checked = t
-                    lvl = st.latched
-                elif not np.isfinite(self.encoder[k, j]):
-                    last = st.last_checked if st.last_checked is not None else start
-                    lvl = Level.STALE if t - last > cfg.stale_after_s else st.latched
-                else:
-                    if cw:
-                        st.warn.step(t, self.disc[k, j], warn[j], cfg)
-                    if ce:
-                        st.error.step(t, self.disc[k, j], error[j], cfg)
-                    st.last_checked = t
-                    lvl = st.latched
+                lvl, _why = st.judge(t, self.disc[k, j], warn_ok[k, j], error_ok[k, j],
+                                     bool(np.isfinite(self.encoder[k, j])), start, warn[j], error[j], cfg)
                 out[k, j] = int(lvl)
         out[self.stale] = int(Level.STALE)
         return out
