@@ -328,12 +328,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
         confident = [float(np.sqrt(np.mean(e_rd[conf[:, j], j] ** 2))) if conf[:, j].any() else None
                      for j in range(6)]
         e_tw = twin_resolved_errors(md.robot, rand["q"][m], rand["q_true"])
-        vis90 = rand["visibility"][:, 1:7] >= 0.9
         report["modes"][m] = {
-            "random_rmse_twin_resolved_deg": np.sqrt((e_tw ** 2).mean(0)).tolist(),
-            "random_mae_twin_resolved_deg": e_tw.mean(0).tolist(),
-            "gt90_rmse_twin_resolved_deg": [float(np.sqrt(np.mean(e_tw[vis90[:, j], j] ** 2)))
-                                            if vis90[:, j].any() else None for j in range(6)],
+            **tool_summary(md, rand, m),  # RMSE, median, twin resolved, > 90 %, mean confidence, ADD
             # the confident estimates (confidence >= 0.5), the wrist twin nearer the truth
             "random_mae_twin_resolved_confident_deg": [float(e_tw[conf[:, j], j].mean()) if conf[:, j].any()
                                                        else None for j in range(6)],
@@ -349,13 +345,9 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             # median |error| / sigma_q = 0.674 (Gaussian) and a mean confidence near the fraction within tolerance
             "sigma_scale": fitters[m].sigma_scale.tolist(),
             "error_over_sigma_median": np.median(error_over_sigma(e_tw, rand["sigma_q"][m]), 0).tolist(),
-            "confidence_mean": rand["confidence"][m].mean(0).tolist(),
             "within_tolerance_fraction": (e_tw < np.degrees(fitters[m].angle_tolerance)).mean(0).tolist(),
-            "random_rmse_deg": np.sqrt((e_rd ** 2).mean(0)).tolist(),
             "random_mae_deg": e_rd.mean(0).tolist(),
-            "random_median_deg": np.median(e_rd, 0).tolist(),
             "table_II": table,
-            **add_metrics(md.robot, kp.P_initial, kp.labels, rand["q"][m], rand["q_true"]),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
         }
     report["tools"] = {"mode": "refine", "trained_with": tool, "images": n_tool,
