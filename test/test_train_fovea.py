@@ -169,3 +169,27 @@ def test_suggested_thresholds_are_exceeded_by_few_of_the_frames_able_to_check_th
             chk = cfg.checkable(conf[:, j], thr)
             assert chk.sum() >= 50 and (e[chk, j] > thr).mean() <= lim
             assert th["per_joint"][j][f"{key}_exceeded_fraction"] == pytest.approx((e[chk, j] > thr).mean())
+
+
+def test_view_cosines_tell_motion_across_the_image_from_motion_in_depth(kr6_model):
+    """Joint 1 turns about the vertical: a camera looking straight down has its ray along that axis (|cos| 1,
+    the arm swings across the image), one level with the shoulder looks across it (|cos| ~ 0, the arm swings
+    in depth).  The bins count every image once per joint and their errors are those of the images in them."""
+    from armpose_ros.fitting import PoseFitter
+    from training.evaluate import VIEW_BINS, by_view_angle, view_cosines
+
+    f = PoseFitter(kr6_model, np.zeros((6, 3)), np.full(6, kr6_model.link_index["link_6"]))
+    q = np.zeros((2, 6))
+    R, t = f.fk(q[0])
+    above = np.eye(4)
+    above[:3, 3] = t[0] + [0.0, 0.0, 3.0]
+    level = np.eye(4)
+    level[:3, 3] = t[0] + [3.0, 0.0, 0.0]
+    assert view_cosines(f, above, q)[0, 0] == pytest.approx(1.0)
+    assert view_cosines(f, level, q)[0, 0] == pytest.approx(0.0, abs=1e-9)
+    c = np.array([[0.1, 0.9], [0.1, 0.5], [0.95, 0.5]])
+    e = np.array([[3.0, 1.0], [4.0, 2.0], [1.0, 6.0]])
+    b = by_view_angle(e, c)["bins"]
+    assert len(b) == len(VIEW_BINS) and [sum(x["count"][j] for x in b) for j in range(2)] == [3, 3]
+    assert b[0]["count"] == [2, 0] and b[0]["rmse_deg"][0] == pytest.approx(np.sqrt(12.5))
+    assert b[0]["mae_deg"] == [3.5, None] and b[2]["mae_deg"][1] == 4.0 and b[4]["mae_deg"] == [1.0, 1.0]

@@ -42,6 +42,10 @@ PAPER_TABLE_II = {  # link: {visibility %: RMSE deg}
 BINS = {"30": (0.20, 0.40), "50": (0.40, 0.60), "70": (0.60, 0.80), ">90": (0.90, 1.01)}
 MODES = ("paper", "refine", "refine_depth")  # refine_depth: refine with the camera's depth axis weighted 0.3
 DEPTH_WEIGHT = 0.3
+# |cos| of the angle between a joint's axis and the camera ray to the joint: near 0 the joint turns the links
+# after it in a plane that holds the line of sight (they move in depth, seen foreshortened); near 1 they move
+# across the image
+VIEW_BINS = ((0.0, 0.2), (0.2, 0.4), (0.4, 0.6), (0.6, 0.8), (0.8, 1.0001))
 TEST_SEED_BASE = 1_000_003  # training uses small seeds; evaluation seeds are disjoint by construction
 
 
@@ -235,6 +239,31 @@ def threshold_rows(th: dict) -> list[str]:
     return [f"| {name} | " + " | ".join(_f(v, d) for v in vals) + " |" for name, vals, d in rows]
 
 
+def view_cosines(fitter: PoseFitter, T_base_camera, q) -> np.ndarray:
+    """(N, dof) |cos| of the angle between each joint's axis and the camera ray to its origin, at poses q (N, dof)."""
+    c = np.asarray(T_base_camera, dtype=float)[:3, 3]
+    out = np.empty(np.shape(q))
+    for i, qi in enumerate(np.asarray(q, dtype=float)):
+        R, t = fitter.fk(qi)
+        axes = np.einsum("jab,jb->ja", R, fitter.axes)
+        ray = t - c
+        out[i] = np.abs(np.einsum("ja,ja->j", axes, ray)) / np.linalg.norm(ray, axis=1)
+    return out
+
+
+def by_view_angle(errors: np.ndarray, cosines: np.ndarray) -> dict:
+    """Per-joint RMSE / MAE / count of errors (N, dof) in the :data:`VIEW_BINS` of the view cosines (N, dof)."""
+    rows = []
+    for lo, hi in VIEW_BINS:
+        sel = (cosines >= lo) & (cosines < hi)
+        rows.append({"cos": [lo, min(hi, 1.0)], "count": sel.sum(0).tolist(),
+                     "rmse_deg": [float(np.sqrt(np.mean(errors[sel[:, j], j] ** 2))) if sel[:, j].any() else None
+                                  for j in range(errors.shape[1])],
+                     "mae_deg": [float(errors[sel[:, j], j].mean()) if sel[:, j].any() else None
+                                 for j in range(errors.shape[1])]})
+    return {"bins": rows}
+
+
 def timing_ms(t: list) -> dict:
     a = np.asarray(t) * 1000
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
@@ -353,6 +382,9 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     report["tools"] = {"mode": "refine", "trained_with": tool, "images": n_tool,
                        "sets": {t: tool_summary(md, _head(s, n_tool), "refine")
                                 for t, s in {tool: rand, **other_tools}.items()}}
+    report["view_angle"] = {"mode": "refine", **by_view_angle(
+        twin_resolved_errors(md.robot, rand["q"]["refine"], rand["q_true"]),
+        view_cosines(fitters["refine"], md.camera.T_base_camera, rand["q_true"]))}
     e_mon = monitor_errors(md.robot, rand["q"]["refine"], rand["q_true"])
     report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon, rand["confidence"]["refine"])}
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
@@ -487,6 +519,18 @@ def markdown(r: dict) -> str:
                              ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")):
                 lines.append(f"| {label} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
                              + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |"))
+    va = r.get("view_angle")
+    if va:
+        lines += ["", f"## Error by viewing direction ({va['mode']}, random set, wrist twin resolved)", "",
+                  "|cos| of the angle between each joint's axis and the camera ray to the joint, at the true pose: "
+                  "near 0 the joint turns the links after it in a plane that holds the line of sight, so they move "
+                  "in depth and the image shows them foreshortened; near 1 they move across the image. "
+                  "Cells: RMSE / MAE deg (count).", "",
+                  "| abs(cos) | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---|---|---|---|---|---|"]
+        for b in va["bins"]:
+            lines.append(f"| {b['cos'][0]:.1f}-{b['cos'][1]:.1f} | " + " | ".join(
+                f"{_f(r_)} / {_f(m_)} ({n})" if n else "-"
+                for r_, m_, n in zip(b["rmse_deg"], b["mae_deg"], b["count"], strict=True)) + " |")
     th = r.get("suggested_thresholds")
     if th:
         lines += ["", "## Fault-monitor thresholds derived from this evaluation", "", th["rule"] + ":", "",
