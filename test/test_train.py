@@ -68,6 +68,31 @@ def test_schedule_warms_up_and_decays():
     assert s.lr(0.5) < 1.0 and s.lr(1.0) == pytest.approx(0.01)
 
 
+def test_hard_weight_leans_on_the_worst_images_of_a_batch():
+    """hard_weight 0 is the plain smooth L1; > 0 weighs an image by its own loss, so the gradient of a badly read
+    image grows relative to a well read one, and the loss of equal images does not change."""
+    import torch
+    import torch.nn.functional as F
+
+    from training.train import point_loss
+
+    y = torch.zeros(4, 2, 5, 3)
+    pred = torch.full_like(y, 0.05)
+    pred[0] = 0.5  # one image read much worse
+    assert point_loss(pred, y) == pytest.approx(F.smooth_l1_loss(pred, y, beta=0.01).item())
+    same = torch.full_like(y, 0.05)
+    assert point_loss(same, y, 0.5).item() == pytest.approx(point_loss(same, y).item(), rel=1e-6)
+    ratios = []
+    for a in (0.0, 0.5, 1.0):
+        p = pred.clone().requires_grad_(True)
+        point_loss(p, y, a).backward()
+        ratios.append((p.grad[0].abs().mean() / p.grad[1].abs().mean()).item())
+    assert ratios[0] == pytest.approx(1.0, rel=1e-5)  # L1 region: equal gradient whatever the error
+    assert ratios[0] < ratios[1] < ratios[2]
+    r = (0.5 - 0.005) / (0.05 - 0.005)  # the two images' smooth L1 (beta 1 cm): 11x
+    assert ratios[2] == pytest.approx(r, rel=1e-3) and ratios[1] == pytest.approx(r ** 0.5, rel=1e-3)
+
+
 def test_heatmap_head_lifts_a_peak_to_its_3d_point():
     """A sharp heatmap peak at a cell centre with a depth lifts to the point the camera sees there, in each view."""
     import torch

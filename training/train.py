@@ -56,6 +56,9 @@ class TrainConfig:
     # evidence, through the per-image jittered camera), decayed linearly to 0 so the end of the run is the
     # 3-D loss alone.  A dense signal on every logit; the coordinate loss alone learns slowly.
     heatmap_weight: float = 0.1
+    # hard examples: each image's 3-D loss weighted by (its loss / the batch mean) ** hard_weight (detached,
+    # normalized to mean 1); 0 = plain mean.  The joint errors are a heavy tail of whole links read wrong.
+    hard_weight: float = 0.0
 
 
 def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
@@ -245,10 +248,10 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
                 with torch.autocast("cpu", dtype=torch.bfloat16):
                     pred, logits = net.forward_with_logits(normalize(x))
                 ce = net.heatmap_loss(logits, uvt[b])
-                loss = F.smooth_l1_loss(pred, y, beta=0.01) + w_hm * ce
+                loss = point_loss(pred, y, cfg.hard_weight) + w_hm * ce
             else:
                 pred = predict(net, normalize(x))
-                loss = F.smooth_l1_loss(pred, y, beta=0.01)  # metres; L1 beyond 1 cm
+                loss = point_loss(pred, y, cfg.hard_weight)  # metres; L1 beyond 1 cm
             opt.zero_grad(set_to_none=True)
             loss.backward()
             run.sched.apply(opt, frac)
@@ -280,6 +283,16 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     state = torch.load(out_dir / "best.pt", weights_only=False)
     net.load_state_dict(state["net"])
     return net.eval()
+
+
+def point_loss(pred: torch.Tensor, y: torch.Tensor, hard_weight: float = 0.0) -> torch.Tensor:
+    """Smooth L1 (m; L1 beyond 1 cm) of the viewpoint clouds; with ``hard_weight`` > 0 each image's share is
+    weighted by (its loss / the batch mean) ** hard_weight, detached and normalized to mean 1."""
+    if hard_weight <= 0:
+        return F.smooth_l1_loss(pred, y, beta=0.01)
+    per = F.smooth_l1_loss(pred, y, beta=0.01, reduction="none").flatten(1).mean(1)
+    w = (per.detach() / per.detach().mean().clamp_min(1e-12)) ** hard_weight
+    return (per * (w / w.mean())).mean()
 
 
 class Schedule:
@@ -365,6 +378,8 @@ def main(argv=None):
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--head", default=NetConfig.head, choices=HEADS)
+    p.add_argument("--hard-weight", type=float, default=TrainConfig.hard_weight,
+                   help="weight each image's loss by (loss / batch mean) ** this (0: plain mean)")
     a = p.parse_args(argv)
     images, q, info = load_training_arrays(a.data)
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
@@ -372,7 +387,7 @@ def main(argv=None):
     from dataclasses import replace
     net_cfg = replace(net_cfg, head=a.head)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
-                      time_budget_min=a.time_budget_min)
+                      time_budget_min=a.time_budget_min, hard_weight=a.hard_weight)
     t = time.time()
     lab = load_labels(a.data)
     uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
