@@ -154,9 +154,21 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
             lines.append(f"| `{name}`{' (trained)' if name == tl['trained_with'] else ''} | "
                          + " | ".join(f"{v:.2f}" for v in t["random_rmse_twin_resolved_deg"])
                          + f" | {t['ADD_mean_mm']:.1f} |")
+    va = ev.get("view_angle")
+    if va:  # the error by how the joint moves the arm relative to the line of sight
+        lines += ["", f"By viewing direction ({va['mode']}, random set, wrist twin resolved; MAE in deg): abs cos "
+                  "of the angle between the joint's axis and the camera ray to it, at the true pose; near 0 the joint "
+                  "moves the links after it in depth, near 1 across the image.", "",
+                  "| abs cos | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for b in va["bins"]:
+            lines.append(f"| {b['cos'][0]:.1f}-{b['cos'][1]:.1f} | " + " | ".join(
+                "–" if v is None else f"{v:.1f} ({n})" for v, n in zip(b["mae_deg"], b["count"], strict=True)) + " |")
     lines += ["",
               "## Limits", "",
               "- Trained for this camera placement only; a new placement needs new data and training.",
+              "- One camera sees depth poorly: joints 2 and 3 are read worst when they move the arm along the line "
+              "of sight (see the viewing-direction table); place the camera so the arm's usual working plane is "
+              "seen side on.",
               "- Synthetic data only: not yet validated on real images.",
               "- Joint 6 is seen only through the tool; angles 360 deg apart look the same (the node tracks the "
               "previous estimate to pick the representative).", ""]
