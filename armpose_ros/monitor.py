@@ -69,6 +69,7 @@ class MonitorConfig:
     min_confidence: float = 0.99  # required P(|estimate error| < threshold) to check a threshold
     stale_after_s: float = 2.0
     confidence_tolerance_deg: float = float(np.degrees(DEFAULT_ANGLE_TOLERANCE))  # confidence = P(|error| < this)
+    coverage_window_s: float = 10.0  # FaultMonitor.coverage: share of the frames of this long that were checked
 
     def __post_init__(self):
         n = len(self.joint_names)
@@ -87,6 +88,8 @@ class MonitorConfig:
             raise ValueError("persistence_s and clear_time_s must be >= 0, stale_after_s > 0")
         if not 0.0 <= self.min_confidence < 1.0:
             raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
+        if not self.coverage_window_s > 0:
+            raise ValueError(f"coverage_window_s must be positive, got {self.coverage_window_s}")
         if not self.confidence_tolerance_deg > 0:
             raise ValueError(f"confidence_tolerance_deg must be positive, got {self.confidence_tolerance_deg}")
 
@@ -192,6 +195,7 @@ class FaultMonitor:
     def reset(self) -> None:
         """Forget all state (e.g. when time jumps back)."""
         self._joints = [_Joint() for _ in self.config.joint_names]
+        self._checks: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (t, WARN checked, ERROR checked)
         self.last_t: float | None = None
         self._start: float | None = None
 
@@ -220,6 +224,7 @@ class FaultMonitor:
         warn_ok = cfg.checkable(conf, cfg.warn_deg)
         error_ok = cfg.checkable(conf, cfg.error_deg)
         out = []
+        checked_warn, checked_error = np.zeros(n, bool), np.zeros(n, bool)
         for j, name in enumerate(cfg.joint_names):
             st = self._joints[j]
             common = dict(encoder=enc[j], estimate=est[j], confidence=conf[j], warn=self.warn[j], error=self.error[j])
@@ -239,9 +244,24 @@ class FaultMonitor:
             else:
                 msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, **common)
+                checked_warn[j], checked_error[j] = check_warn, True
             st.report = rep
             out.append(rep)
+        self._checks.append((t, checked_warn, checked_error))
+        while self._checks and self._checks[0][0] <= t - cfg.coverage_window_s:
+            self._checks.popleft()
         return out
+
+    def coverage(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per joint, the share of the updates of the last ``coverage_window_s`` that compared the estimate with the
+        encoder against the WARN / the ERROR threshold (NaN before the first update): how much of the time the
+        camera actually watches each joint."""
+        if not self._checks:
+            nan = np.full(len(self.config.joint_names), np.nan)
+            return nan, nan.copy()
+        w = np.mean([c[1] for c in self._checks], axis=0)
+        e = np.mean([c[2] for c in self._checks], axis=0)
+        return w, e
 
     def reports(self) -> list[JointReport]:
         """The reports of the last update (STALE "no estimate yet" before the first)."""

@@ -37,6 +37,7 @@ OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 ESTIMATE_TOPIC = "/armpose_estimator/joint_states"
 LOW_CONFIDENCE = "cannot be checked now"
+ERROR_ONLY = "ERROR threshold only"  # checked, but too vague for the WARN threshold (monitor.WARN_UNCHECKED)
 FORMAT = "armpose-scenario-v1"
 
 
@@ -223,6 +224,13 @@ class BagScore:
     occluded_mask: np.ndarray | None = None
     plots: list[str] = field(default_factory=list)
     session: dict = field(default_factory=dict)
+    # per joint, of the statuses that were not STALE: how many, and how many checked the WARN / the ERROR threshold
+    coverage: dict = field(default_factory=dict)
+
+
+def _unchecked(message: str) -> bool:
+    """A joint status that did not compare the estimate with the encoder (low confidence, no encoder value)."""
+    return LOW_CONFIDENCE in message or "not compared" in message
 
 
 def _wrap(a):
@@ -296,6 +304,13 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
             res["image_stamp_delay_s"] = (round(float(ds.image_stamp[k] - t0 - a), 3)
                                           if k is not None and math.isfinite(ds.image_stamp[k]) else None)
             res["message"] = ds.message[k][j] if k is not None else None
+            # how often the monitor could judge the joint at all during the fault (a confident estimate and an
+            # encoder value): a fault missed while the camera could not check the joint is a different miss
+            n_st = int(win.sum())
+            msgs = [ds.message[k][j] for k in np.flatnonzero(win)]
+            res["warn_checked_fraction"] = round(sum(not _unchecked(m) and ERROR_ONLY not in m for m in msgs)
+                                                 / n_st, 3) if n_st else None
+            res["error_checked_fraction"] = round(sum(not _unchecked(m) for m in msgs) / n_st, 3) if n_st else None
             # isolation: alarms on the other joints while this fault lasts
             for jj in range(6):
                 if jj == j:
@@ -305,6 +320,13 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
                         sc.isolation.append({"fault": f"{f['kind']} {f['joint_name']} at {a:.1f} s",
                                              "joint": JOINTS[jj], "t": round(t_on, 3), "level": LEVEL_NAMES[worst]})
         sc.faults.append(res)
+
+    # --- coverage: how much of the time the monitor could judge each joint at all
+    live = ds.level != STALE
+    chk = np.array([[not _unchecked(m) for m in row] for row in ds.message], bool).reshape(ds.level.shape)
+    err_only = np.array([[ERROR_ONLY in m for m in row] for row in ds.message], bool).reshape(ds.level.shape)
+    sc.coverage = {"statuses": live.sum(0).tolist(), "error_checked": (live & chk).sum(0).tolist(),
+                   "warn_checked": (live & chk & ~err_only).sum(0).tolist()}
 
     # --- healthy stretches and false alarms
     healthy = _subtract([(warmup_s, dur)], fault_windows)
@@ -412,7 +434,10 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
         "offsets_detected_within_1s": {"pass": len(req_ok) == len(req) and len(req) > 0, "required": len(req),
                                        "detected_in_time": len(req_ok),
                                        "missed": [f"{f['bag']}: {f['joint_name']} {f['size']:+g} deg at "
-                                                  f"{f['start']:.1f} s (delay {f['delay_s']})"
+                                                  f"{f['start']:.1f} s (delay {f['delay_s']}"
+                                                  + (f"; its statuses checked WARN in {f['warn_checked_fraction']:.0%}"
+                                                     f", ERROR in {f['error_checked_fraction']:.0%}"
+                                                     if f.get("warn_checked_fraction") is not None else "") + ")"
                                                   for f in req if f not in req_ok]},
     }
     if occlusions:
@@ -441,10 +466,21 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                                  "not_occluded": _err_stats(e_all[~occ]) if e_all is not None else {},
                                  "occluded": _err_stats(e_all[occ]) if e_all is not None and occ.any() else {}},
         "occlusions": occlusions,
+        "coverage": _coverage(scores),
         "faults": faults,
         "criteria": criteria,
         "pass": bool(all(c["pass"] for c in criteria.values())),
     }
+
+
+def _coverage(scores: list[BagScore]) -> dict:
+    """Per joint over all bags: the share of the (not STALE) statuses that checked the WARN / the ERROR threshold."""
+    tot = {k: np.sum([s.coverage[k] for s in scores if s.coverage], axis=0) if any(s.coverage for s in scores)
+           else np.zeros(len(JOINTS)) for k in ("statuses", "warn_checked", "error_checked")}
+    n = np.maximum(tot["statuses"], 1)
+    return {"statuses": np.asarray(tot["statuses"], int).tolist(),
+            "warn_checked_fraction": np.round(tot["warn_checked"] / n, 3).tolist(),
+            "error_checked_fraction": np.round(tot["error_checked"] / n, 3).tolist()}
 
 
 def write_report(summary: dict, out_dir, name: str = "report") -> tuple[Path, Path]:
@@ -486,7 +522,7 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
     for k, c in s["criteria"].items():
         detail = ", ".join(f"{a}: {b}" for a, b in c.items() if a not in ("pass", "missed"))
         if c.get("missed"):
-            detail += "; missed: " + "; ".join(c["missed"][:5])
+            detail += "; missed: " + "; ".join(c["missed"])
         L.append(f"| {k.replace('_', ' ')} | {'PASS' if c['pass'] else 'FAIL'} | {detail} |")
     L += ["", "## Faults by kind", "", "Detected: WARN or ERROR on the faulty joint (STALE for a dropout); delay from "
           "the fault's start to the alarm on /diagnostics.", "",
@@ -496,6 +532,28 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
         if v["count"]:
             L.append(f"| {k} | {v['count']} | {v['detected']} | {_fmt(v['detection_rate'])} | "
                      f"{_fmt(v['delay_median_s'])} | {_fmt(v['delay_max_s'])} | {v['error_detected']} |")
+    req = s["criteria"].get("offsets_detected_within_1s", {})
+    ck = {True: [], False: []}
+    for f in s["faults"]:
+        if f.get("warn_checked_fraction") is not None:
+            ck[bool(f["detected"])].append(f["warn_checked_fraction"])
+    if ck[True] or ck[False]:
+        L += ["", "WARN checked: the share of a fault's joint statuses (during the fault and 1 s after) that compared "
+              "the estimate with the encoder against the WARN threshold (the others checked the ERROR threshold "
+              "only, the estimate too vague for WARN, or could not check the joint at all). Median over the faults "
+              f"(not dropouts): detected {_fmt(float(np.median(ck[True])) if ck[True] else None)}, "
+              f"missed {_fmt(float(np.median(ck[False])) if ck[False] else None)}."
+              + (f" The {len(req.get('missed', []))} offsets required within 1 s but not detected so have their "
+                 "shares in the acceptance table above." if req.get("missed") else "")]
+    cov = s.get("coverage")
+    if cov and sum(cov["statuses"]):
+        L += ["", "## Coverage", "", "Share of each joint's statuses (not STALE) in which the monitor compared the "
+              "estimate with the encoder: the rest said the joint cannot be checked now (its estimate too vague "
+              "for the threshold) or had no encoder value.", "", "| | " + " | ".join(JOINTS) + " |",
+              "|---|" + "---:|" * len(JOINTS),
+              "| WARN threshold checked | " + " | ".join(f"{v:.2f}" for v in cov["warn_checked_fraction"]) + " |",
+              "| ERROR threshold checked | " + " | ".join(f"{v:.2f}" for v in cov["error_checked_fraction"]) + " |",
+              "| statuses | " + " | ".join(str(v) for v in cov["statuses"]) + " |"]
     fa = s["false_alarms"]
     L += ["", "## False alarms on healthy stretches", "",
           f"{fa['warn_or_error']} alarms (WARN or worse; {_fmt(fa['warn_or_error_per_minute'], 3)} per minute), "

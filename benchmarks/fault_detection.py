@@ -74,6 +74,7 @@ def run(args) -> int:
           flush=True)
     domain = random.SystemRandom().randint(1, 100)
     pairs = []
+    n_kept = 0
     t0 = time.time()
     for i, d in enumerate(scen):
         sc = load_scenario(d)
@@ -85,6 +86,7 @@ def run(args) -> int:
         if done and not args.restart:
             print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
             pairs.append((truth, rec))
+            n_kept += 1
             continue
         kept_bag = args.reuse_bags and (bag / "faults.json").is_file() and \
             json.loads((bag / "faults.json").read_text()).get("scenario_hash") == sc.hash()
@@ -116,6 +118,13 @@ def run(args) -> int:
                 "node": "child process" if args.node_process else "in-process",
                 "bags_reused": bool(args.reuse_bags), "machine": platform.platform(),
                 "cpus": os.cpu_count(), "wall_min": round((time.time() - t0) / 60, 2)}
+    prev = out / "fault_detection.json"
+    if n_kept == len(scen) and prev.is_file():  # nothing replayed now: the replay's own facts stay
+        before = json.loads(prev.read_text()).get("run", {})
+        if before.get("seed") == args.seed and before.get("estimator") == args.estimator:
+            scored_at = s["run"]["date"]
+            s["run"].update({k: before[k] for k in ("date", "node", "bags_reused", "wall_min", "machine")
+                             if k in before}, rescored=scored_at)
     out.mkdir(parents=True, exist_ok=True)
     # the committed result: the JSON and markdown, plus the first bag's plots next to them
     plots = [Path(p) for b in s["bags"][:1] for p in b["plots"]]

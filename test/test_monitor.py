@@ -162,6 +162,30 @@ def test_low_confidence_never_alarms_and_says_so():
     assert 3.5 <= t_err <= 3.5 + 2 * DT  # persistence counts from when it became checkable
 
 
+def test_coverage_is_the_share_of_recent_frames_that_were_checked():
+    """a2: sure for 6 s, then too vague for anything; a3: vague enough for ERROR only; a4 without an encoder value
+    for the last 2 s.  Over the last 10 s at t = 12: a2 checked in 40 %, a3 at ERROR only, a4 in 80 %."""
+    mon = monitor(coverage_window_s=10.0)
+    assert np.isnan(mon.coverage()[0]).all()
+    cfg = mon.config  # a3: a confidence that can check ERROR (8 deg) but not WARN (4 deg)
+    c3 = next(c for c in np.linspace(0.3, 0.99, 300) if cfg.checkable(c, ERROR[2]) and not cfg.checkable(c, WARN[2]))
+    for t in np.arange(0.0, 12.0 + DT / 2, DT):
+        conf = np.ones(6)
+        conf[1] = 1.0 if t < 6.0 else 0.05
+        conf[2] = c3
+        enc = motion(t).copy()
+        if t >= 10.0:
+            enc[3] = np.nan
+        mon.update(t, motion(t), conf, enc)
+    w, e = mon.coverage()
+    assert w[0] == pytest.approx(1.0) and e[0] == pytest.approx(1.0)
+    assert w[1] == pytest.approx(0.4, abs=0.01) and e[1] == pytest.approx(0.4, abs=0.01)
+    assert w[2] == 0.0 and e[2] == pytest.approx(1.0)
+    assert w[3] == pytest.approx(0.8, abs=0.01) and e[3] == pytest.approx(0.8, abs=0.01)
+    with pytest.raises(ValueError, match="coverage_window_s"):
+        MonitorConfig(J, WARN, ERROR, coverage_window_s=0.0)
+
+
 def test_hysteresis_holds_the_level_between_the_thresholds():
     mon = monitor(persistence_s=0.2, clear_time_s=0.5)
     q = np.zeros(6)

@@ -293,6 +293,8 @@ def test_constant_offset_raises_error_on_that_joint_only_and_clears(make_node):
     v = values(err_status)
     assert float(v["discrepancy (deg)"]) == pytest.approx(10.0, abs=0.01)
     assert "ERROR threshold exceeded" in err_status.message and v["checked"] == "true"
+    # a sure estimate with an encoder value at every image: the joint is watched all the time
+    assert float(v["checked at WARN, last 10 s (%)"]) > 90.0 and float(v["checked at ERROR, last 10 s (%)"]) > 90.0
     assert node.counts["dropped"] == 0
 
 

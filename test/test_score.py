@@ -45,6 +45,12 @@ def _timeline():
             lv[5] = WARN  # a false alarm on a healthy stretch
         if 24.25 <= t < 27.0:
             msg[4] = msg[5] = "cannot be checked now (low confidence)"
+        if 2.0 <= t < 3.0:
+            msg[0] = "encoder agrees with the camera; ERROR threshold only (too vague for WARN)"
+        if 5.0 <= t < 5.5:  # the a2 offset's first statuses: checked against ERROR only
+            msg[1] = "encoder agrees with the camera; ERROR threshold only (too vague for WARN)"
+        if 12.5 <= t < 13.5:
+            msg[3] = "cannot be checked now (low confidence)"  # during the missed a4 offset
         rows.append((t, lv, msg))
     return rows
 
@@ -109,6 +115,15 @@ def test_score_of_a_known_recording(scenario_bag, recording, tmp_path):
     assert off2["image_stamp_delay_s"] == pytest.approx(0.70)
     assert off2["max_encoder_error_deg"] == pytest.approx(10.0, abs=1e-6) and off2["exceeds_error_at"] == 0.0
     assert not off4["detected"] and off4["delay_s"] is None
+    # statuses at 12.0, 12.25, ..., 15.0 (the fault + 1 s grace): 4 of the 13 could not check a4
+    assert off4["warn_checked_fraction"] == off4["error_checked_fraction"] == pytest.approx(9 / 13, abs=1e-3)
+    assert off2["warn_checked_fraction"] == pytest.approx(15 / 17, abs=1e-3) and off2["error_checked_fraction"] == 1.0
+    assert "warn_checked_fraction" not in drop
+    # coverage: 121 statuses, 6 of them STALE (18.0-19.25 s); a1 ERROR-only in 4, a2 in 2, a4 unchecked in 4,
+    # a5-a6 in 11
+    assert sc.coverage["statuses"] == [115] * 6
+    assert sc.coverage["warn_checked"] == [111, 113, 115, 111, 104, 104]
+    assert sc.coverage["error_checked"] == [115, 115, 115, 111, 104, 104]
     assert drop["detected"] and drop["delay_s"] == pytest.approx(1.0) and "no encoder data" in drop["message"]
     # healthy: [1, 5) + [11, 12) + [22, 30) minus nothing else = 4 + 1 + 8 s
     assert sc.healthy_s == pytest.approx(13.0)
@@ -134,7 +149,8 @@ def test_false_alarm_on_a_healthy_stretch_and_the_report(scenario_bag, recording
                                              "delay_max_s": 0.75, "error_detected": 1}
     c = s["criteria"]
     assert not c["offsets_detected_within_1s"]["pass"] and c["offsets_detected_within_1s"]["required"] == 2
-    assert "joint_a4 +12 deg at 12.0 s" in c["offsets_detected_within_1s"]["missed"][0]
+    assert "joint_a4 +12 deg at 12.0 s (delay None; its statuses checked WARN in 69%, ERROR in 69%)" in \
+        c["offsets_detected_within_1s"]["missed"][0]
     # the a2 ERROR lasts until 9.5 s, 0.5 s into the healthy stretch that starts 1 s after the fault
     assert not c["no_error_on_healthy_stretches"]["pass"]
     assert c["no_error_on_healthy_stretches"]["error_time_s"] == pytest.approx(0.5)
@@ -144,5 +160,7 @@ def test_false_alarm_on_a_healthy_stretch_and_the_report(scenario_bag, recording
     assert json.loads(js.read_text())["criteria"] == json.loads(json.dumps(c))
     text = md.read_text()
     for part in ("# known", "| offsets detected within 1s | FAIL |", "| offset | 2 | 1 | 0.50 |", "## Occlusions",
-                 "![scored_timeline](scored_timeline.png)", "| scored | dropout | all |"):
+                 "![scored_timeline](scored_timeline.png)", "| scored | dropout | all |",
+                 "(not dropouts): detected 0.88, missed 0.69.", "## Coverage",
+                 "| WARN threshold checked | 0.96 | 0.98 | 1.00 | 0.96 | 0.90 | 0.90 |"):
         assert part in text, part

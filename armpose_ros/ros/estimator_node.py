@@ -500,7 +500,10 @@ class EstimatorNode(Node):
         joint_statuses = []
         reports = self.monitor.reports() if self.monitor is not None else \
             [JointReport(n, Level.STALE, "") for n in self.joint_names]
-        for name, r in zip(self.joint_names, reports, strict=True):
+        nan = np.full(len(self.joint_names), np.nan)
+        cov_w, cov_e = self.monitor.coverage() if self.monitor is not None else (nan, nan)
+        window = f"{self.monitor.config.coverage_window_s:g}" if self.monitor is not None else "10"
+        for j, (name, r) in enumerate(zip(self.joint_names, reports, strict=True)):
             if not self.ready:
                 level, msg = Level.STALE, f"no estimate: the pipeline is not running ({self.setup_error})"
             elif images_stale:
@@ -516,6 +519,8 @@ class EstimatorNode(Node):
                       ("error threshold (deg)", _deg(r.error)), ("confidence", _num(r.confidence, 3)),
                       ("min confidence", _num(self.monitor.config.min_confidence if self.monitor else math.nan, 3)),
                       ("checked", "true" if r.checked else "false"),
+                      (f"checked at WARN, last {window} s (%)", _num(100 * cov_w[j], 1)),
+                      (f"checked at ERROR, last {window} s (%)", _num(100 * cov_e[j], 1)),
                       ("image stamp (s)", _num(self._last_image_stamp, 6))]
             joint_statuses.append(self._status(name, level, msg, values))
         # --- pipeline
