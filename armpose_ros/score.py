@@ -32,12 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .monitor import WARN_UNCHECKED
+
 JOINTS = [f"joint_a{i}" for i in range(1, 7)]
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
 ESTIMATE_TOPIC = "/armpose_estimator/joint_states"
 LOW_CONFIDENCE = "cannot be checked now"
-ERROR_ONLY = "ERROR threshold only"  # checked, but too vague for the WARN threshold (monitor.WARN_UNCHECKED)
 FORMAT = "armpose-scenario-v1"
 
 
@@ -228,9 +229,14 @@ class BagScore:
     coverage: dict = field(default_factory=dict)
 
 
-def _unchecked(message: str) -> bool:
-    """A joint status that did not compare the estimate with the encoder (low confidence, no encoder value)."""
-    return LOW_CONFIDENCE in message or "not compared" in message
+def _checked(ds: DiagSeries) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 6) bool, per status and joint: the estimate was compared with the encoder against the WARN threshold,
+    and against the ERROR threshold (the others said the joint cannot be checked now, or had no encoder value)."""
+    shape = ds.level.shape
+    error = np.array([[not (LOW_CONFIDENCE in m or "not compared" in m) for m in row] for row in ds.message],
+                     bool).reshape(shape)
+    error_only = np.array([[WARN_UNCHECKED in m for m in row] for row in ds.message], bool).reshape(shape)
+    return error & ~error_only, error
 
 
 def _wrap(a):
@@ -266,6 +272,7 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
     t_true, t_enc, t_est = rel(t_true), rel(t_enc), rel(t_est)
     sc = BagScore(name, dur, session=session or {})
     warn, err = ds.warn_deg, ds.error_deg
+    warn_checked, error_checked = _checked(ds)
 
     # --- faults
     fault_windows = []
@@ -304,13 +311,10 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
             res["image_stamp_delay_s"] = (round(float(ds.image_stamp[k] - t0 - a), 3)
                                           if k is not None and math.isfinite(ds.image_stamp[k]) else None)
             res["message"] = ds.message[k][j] if k is not None else None
-            # how often the monitor could judge the joint at all during the fault (a confident estimate and an
-            # encoder value): a fault missed while the camera could not check the joint is a different miss
-            n_st = int(win.sum())
-            msgs = [ds.message[k][j] for k in np.flatnonzero(win)]
-            res["warn_checked_fraction"] = round(sum(not _unchecked(m) and ERROR_ONLY not in m for m in msgs)
-                                                 / n_st, 3) if n_st else None
-            res["error_checked_fraction"] = round(sum(not _unchecked(m) for m in msgs) / n_st, 3) if n_st else None
+            # how often the monitor could judge the joint against each threshold during the fault: a fault missed
+            # while the estimate was too vague for the WARN threshold is a different miss from one it saw and let by
+            for key, chk in (("warn_checked_fraction", warn_checked), ("error_checked_fraction", error_checked)):
+                res[key] = round(float(chk[win, j].mean()), 3) if win.any() else None
             # isolation: alarms on the other joints while this fault lasts
             for jj in range(6):
                 if jj == j:
@@ -321,12 +325,10 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
                                              "joint": JOINTS[jj], "t": round(t_on, 3), "level": LEVEL_NAMES[worst]})
         sc.faults.append(res)
 
-    # --- coverage: how much of the time the monitor could judge each joint at all
+    # --- coverage: how much of the time the monitor could judge each joint against each threshold
     live = ds.level != STALE
-    chk = np.array([[not _unchecked(m) for m in row] for row in ds.message], bool).reshape(ds.level.shape)
-    err_only = np.array([[ERROR_ONLY in m for m in row] for row in ds.message], bool).reshape(ds.level.shape)
-    sc.coverage = {"statuses": live.sum(0).tolist(), "error_checked": (live & chk).sum(0).tolist(),
-                   "warn_checked": (live & chk & ~err_only).sum(0).tolist()}
+    sc.coverage = {"statuses": live.sum(0).tolist(), "error_checked": (live & error_checked).sum(0).tolist(),
+                   "warn_checked": (live & warn_checked).sum(0).tolist()}
 
     # --- healthy stretches and false alarms
     healthy = _subtract([(warmup_s, dur)], fault_windows)
