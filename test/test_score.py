@@ -164,3 +164,15 @@ def test_false_alarm_on_a_healthy_stretch_and_the_report(scenario_bag, recording
                  "(not dropouts): detected 0.88, missed 0.69.", "## Coverage",
                  "| WARN threshold checked | 0.96 | 0.98 | 1.00 | 0.96 | 0.90 | 0.90 |"):
         assert part in text, part
+
+
+def test_the_demo_prints_the_coverage(scenario_bag, recording, tmp_path, capsys):
+    from training.demo import print_score
+
+    s, _md, _js = score([(scenario_bag, recording)], tmp_path, name="fd", title="known")
+    print_score(s, tmp_path / "fd.md")
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if "checked against" in ln)
+    # 111, 113, 115, 111, 104, 104 of 115 statuses at WARN; a4-a6 unchecked entirely in some (test above)
+    assert line.strip() == ("checked against WARN / ERROR (% of the statuses): a1 96/100  a2 98/100  a3 100/100  "
+                            "a4 96/96  a5 90/90  a6 90/90"), line

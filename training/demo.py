@@ -156,6 +156,11 @@ def print_score(s: dict, report: Path) -> None:
         print(f"  occlusion {o['start']:.1f}-{o['end']:.1f} s ({o['target']}): low confidence on "
               f"{', '.join(o['joints'])} in {o['low_confidence_fraction'] * 100:.0f} % of the statuses, "
               f"{'ERROR' if o['any_error'] else 'no ERROR'}")
+    cov = s.get("coverage")
+    if cov and sum(cov["statuses"]):
+        print("  checked against WARN / ERROR (% of the statuses): " + "  ".join(
+            f"a{k + 1} {100 * w:.0f}/{100 * e:.0f}"
+            for k, (w, e) in enumerate(zip(cov["warn_checked_fraction"], cov["error_checked_fraction"], strict=True))))
     e = s["estimation_error_deg"]["not_occluded"] or s["estimation_error_deg"]["all"]
     if e:
         print("  estimation error RMSE (deg, not occluded): " + "  ".join(f"a{k[-1]} {v['rmse']:.1f}"
