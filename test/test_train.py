@@ -58,6 +58,13 @@ def test_train_reduces_error_and_resumes(tiny_data, tmp_path, head):
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
     assert to_input(torch.from_numpy(images[:2])).shape == (2, 3, 64, 64)
+    # a warm restart from the best weights: a new run that starts where they are, not from scratch
+    best = min(float(r["val_error_mm"]) for r in rows)
+    cfg3 = TrainConfig(epochs=1, batch=16, lr=1e-9, val_fraction=0.2, heatmap_weight=0.0)
+    train(images, targets, net_cfg, cfg3, tmp_path / "warm", log=lambda *a: None, geometry=geometry,
+          init=tmp_path / "best.pt")
+    warm = float(next(csv.DictReader((tmp_path / "warm" / "log.csv").open()))["val_error_mm"])
+    assert abs(warm - best) < 0.2 * best and abs(warm - best) < abs(start - best), (warm, best, start)
 
 
 def test_schedule_warms_up_and_decays():

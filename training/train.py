@@ -209,7 +209,10 @@ class Run:
 
 
 def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
-          resume: bool = False, log=print, geometry: LiftGeometry | None = None, uv_targets: np.ndarray | None = None):
+          resume: bool = False, log=print, geometry: LiftGeometry | None = None, uv_targets: np.ndarray | None = None,
+          init: Path | None = None):
+    """Train into ``out_dir``; ``resume`` continues its ``last.pt``, ``init`` (a checkpoint of the same network)
+    starts from those weights with a fresh optimizer and schedule (a warm restart; ignored when resuming)."""
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
@@ -225,6 +228,9 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     if net_cfg.head != "regression" and geometry is None:
         raise ValueError(f"the {net_cfg.head} head needs the camera geometry (train.lift_geometry)")
     net = build_network(net_cfg, geometry, mean, std).to(memory_format=torch.channels_last)
+    if init is not None:
+        net.load_state_dict(torch.load(init, weights_only=False)["net"])
+        log(f"weights from {init}")
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
     steps_per_epoch, best = run.steps_per_epoch, run.best
@@ -378,6 +384,8 @@ def main(argv=None):
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--head", default=NetConfig.head, choices=HEADS)
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this checkpoint's weights (best.pt or <name>.pt) with a fresh schedule")
     p.add_argument("--hard-weight", type=float, default=TrainConfig.hard_weight,
                    help="weight each image's loss by (loss / batch mean) ** this (0: plain mean)")
     a = p.parse_args(argv)
@@ -392,9 +400,10 @@ def main(argv=None):
     lab = load_labels(a.data)
     uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
     train(images, targets, net_cfg, cfg, a.out, resume=a.resume, geometry=lift_geometry(info, T_V, targets),
-          uv_targets=uv)
+          uv_targets=uv, init=a.init)
     (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
-                                                       "net": net_cfg.to_dict(), "data": str(a.data)}, indent=1))
+                                                       "net": net_cfg.to_dict(), "data": str(a.data),
+                                                       "init": None if a.init is None else str(a.init)}, indent=1))
 
 
 def load_training_arrays(root) -> tuple[np.ndarray, np.ndarray, dict]:
