@@ -56,6 +56,7 @@ class Level(IntEnum):
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
 WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
 HELD = "level held until a check clears it"
+COVERAGE_WINDOW_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ class MonitorConfig:
     min_confidence: float = 0.99  # required P(|estimate error| < threshold) to check a threshold
     stale_after_s: float = 2.0
     confidence_tolerance_deg: float = float(np.degrees(DEFAULT_ANGLE_TOLERANCE))  # confidence = P(|error| < this)
-    coverage_window_s: float = 10.0  # FaultMonitor.coverage: share of the frames of this long that were checked
+    coverage_window_s: float = COVERAGE_WINDOW_S  # FaultMonitor.coverage: share of the frames this long checked
 
     def __post_init__(self):
         n = len(self.joint_names)

@@ -477,8 +477,9 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
 
 def _coverage(scores: list[BagScore]) -> dict:
     """Per joint over all bags: the share of the (not STALE) statuses that checked the WARN / the ERROR threshold."""
-    tot = {k: np.sum([s.coverage[k] for s in scores if s.coverage], axis=0) if any(s.coverage for s in scores)
-           else np.zeros(len(JOINTS)) for k in ("statuses", "warn_checked", "error_checked")}
+    covs = [s.coverage for s in scores if s.coverage]
+    tot = {k: np.sum([c[k] for c in covs], axis=0) if covs else np.zeros(len(JOINTS))
+           for k in ("statuses", "warn_checked", "error_checked")}
     n = np.maximum(tot["statuses"], 1)
     return {"statuses": np.asarray(tot["statuses"], int).tolist(),
             "warn_checked_fraction": np.round(tot["warn_checked"] / n, 3).tolist(),

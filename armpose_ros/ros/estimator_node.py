@@ -34,7 +34,7 @@ from ..dds import use_package_dds_profile
 from ..estimator import Estimator, ModelError
 from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
-from ..monitor import FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window
+from ..monitor import COVERAGE_WINDOW_S, FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window
 from ..paths import SOURCE_ROOT, data_file, share_dir
 from ..sync import EncoderBuffer
 
@@ -502,7 +502,7 @@ class EstimatorNode(Node):
             [JointReport(n, Level.STALE, "") for n in self.joint_names]
         nan = np.full(len(self.joint_names), np.nan)
         cov_w, cov_e = self.monitor.coverage() if self.monitor is not None else (nan, nan)
-        window = f"{self.monitor.config.coverage_window_s:g}" if self.monitor is not None else "10"
+        window = f"{self.monitor.config.coverage_window_s if self.monitor is not None else COVERAGE_WINDOW_S:g}"
         for j, (name, r) in enumerate(zip(self.joint_names, reports, strict=True)):
             if not self.ready:
                 level, msg = Level.STALE, f"no estimate: the pipeline is not running ({self.setup_error})"
