@@ -88,6 +88,7 @@ lights:
   directional_prob: 0.3     # else spot lights aimed at the robot
   color_temperature: 0.15   # max warm / cold tint
   shadow_prob: 0.0          # shadows cost one extra pass per light
+  shadow_size: 1024         # shadow map texels per side (256 renders ~1.5x faster, with coarser shadow edges)
 
 noise:
   enabled: true

@@ -26,6 +26,7 @@ SMALL = {"render": {"shard_size": 2}}
     ({"room": {"wall_distance": [0.5, 2.0]}}, "room.wall_distance: low 0.5 is below the minimum 1.25"),
     ({"render": {"tool": "hammer"}}, "render.tool: unknown tool 'hammer'"),
     ({"render": {"crop": "centre"}}, "render.crop: must be 'workspace' or 'full'"),
+    ({"lights": {"shadow_size": 8}}, "lights.shadow_size: an integer of at least 16 texels, got 8"),
 ])
 def test_bad_config_is_rejected_with_a_clear_message(override, message):
     from training.randomization import ConfigError, load_config
@@ -286,3 +287,27 @@ def test_supersampled_images_keep_the_configured_size():
     # same scene: the robot covers about the same pixels
     ra, rb = (a["mask"] >= 1) & (a["mask"] <= 7), (b["mask"] >= 1) & (b["mask"] <= 7)
     assert (ra & rb).sum() / max(1, (ra | rb).sum()) > 0.7
+
+
+def test_cast_shadows_change_the_image_not_the_scene():
+    """lights.shadow_prob = 1 renders the same pose and scene with shadows; lights.shadow_size reaches MuJoCo."""
+    from armpose_ros.paths import data_file
+    from training.datagen import SampleGenerator, prepare
+    from training.randomization import load_config
+
+    out = {}
+    for prob, size in ((0.0, 1024), (1.0, 256)):
+        cfg = load_config(data_file("config", "datagen.yaml"), {"render": {"width": 64, "height": 64},
+                                                                 "lights": {"shadow_prob": prob, "shadow_size": size}})
+        g = SampleGenerator(prepare(cfg), 5)
+        try:
+            assert g.renderer.model.vis.quality.shadowsize == size
+            out[prob] = [g.make(i) for i in range(3)]
+        finally:
+            g.close()
+    for a, b in zip(out[0.0], out[1.0], strict=True):
+        assert np.allclose(a["q"], b["q"]) and np.allclose(a["visibility"], b["visibility"])
+    # shadows only darken: some images change, none gets brighter on average
+    diff = [b["image"].astype(float).mean() - a["image"].astype(float).mean()
+            for a, b in zip(out[0.0], out[1.0], strict=True)]
+    assert max(diff) <= 0.0 and min(diff) < -0.2, diff

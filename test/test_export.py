@@ -78,3 +78,17 @@ def test_model_card_describes_each_head():
     assert "1/8" in head_text({"head": "heatmap", "heatmap_stride": 8})
     assert "2 bins per pixel" in head_text({"head": "coord", "heatmap_stride": 8, "coord_bins_per_px": 2})
     assert "whole-map" in head_text({})  # v0 metadata has no head field: the regression head
+
+
+def test_model_card_names_the_shadow_limit_only_when_shadows_hurt():
+    from training.model_card import _shadow_limit
+
+    def sh(clean, shadow, seen=0.0):
+        key = "random_mae_twin_resolved_deg"
+        return {"trained_shadow_prob": seen, "sets": {"as configured": {key: clean + [0] * 3},
+                                                      "cast shadows": {key: shadow + [0] * 3}}}
+
+    (line,) = _shadow_limit(sh([10.0, 7.6, 12.6], [30.7, 20.6, 29.3]))
+    assert "had none" in line and "10.0 / 7.6 / 12.6 to 30.7 / 20.6 / 29.3" in line
+    assert "25%" in _shadow_limit(sh([10.0, 7.6, 12.6], [30.7, 20.6, 29.3], seen=0.25))[0]
+    assert _shadow_limit(sh([10.0, 7.6, 12.6], [11.0, 8.0, 30.0])) == []  # joints 1-2 hold: no limit to name

@@ -51,6 +51,11 @@ def test_quick_evaluation_through_the_runtime_path(tmp_path):
     e = angle_errors(raw["rand_q_refine"][:8], raw["rand_q_true"][:8])
     assert np.allclose(tl["sets"]["gripper"]["random_median_deg"], np.median(e, 0))
     assert "## With and without the tool" in (tmp_path / "evaluation.md").read_text()
+    sh = r["shadows"]  # the first images again with cast shadows: the same poses, another image
+    assert sh["trained_shadow_prob"] == 0.0 and sh["images"] == 8
+    assert np.allclose(sh["sets"]["as configured"]["random_median_deg"], np.median(e, 0))
+    assert sh["sets"]["cast shadows"]["random_median_deg"] != sh["sets"]["as configured"]["random_median_deg"]
+    assert "## With and without cast shadows" in (tmp_path / "evaluation.md").read_text()
     va = r["view_angle"]["bins"]  # every random image once per joint, in one viewing-direction bin
     assert [sum(b["count"][j] for b in va) for j in range(6)] == [24] * 6
     assert "## Error by viewing direction" in (tmp_path / "evaluation.md").read_text()

@@ -189,7 +189,8 @@ class SampleGenerator:
         self.textures = make_texture_bank(self.cfg.textures, self.seed)
         ss = self.ss = int(r.supersample)
         self.renderer = SceneRenderer(r.width * ss, r.height * ss, r.tool, self.textures,
-                                      max_distractors=r.max_distractors, mesh_reduction=r.mesh_reduction)
+                                      max_distractors=r.max_distractors, mesh_reduction=r.mesh_reduction,
+                                      shadow_size=int(self.cfg.lights.shadow_size))
         self.samples = surface_samples(self.desc, self.renderer.tool, r.visibility_samples, seed=0)
         crop = setup.crop if setup.crop is not None else (0, 0, setup.camera.width, setup.camera.height)
         self.outside = (outside_image_region(setup.camera, setup.crop, (r.width, r.height))

@@ -52,14 +52,14 @@ TEST_SEED_BASE = 1_000_003  # training uses small seeds; evaluation seeds are di
 class TestRenderer:
     """Renders full 640x480 camera images with the training randomization, at given or random poses."""
 
-    def __init__(self, tool: str, seed: int, config=None):
+    def __init__(self, tool: str, seed: int, config=None, overrides: dict | None = None):
         from armpose_ros.paths import data_file
 
         from .datagen import SampleGenerator, prepare
         from .randomization import load_config
 
         cfg = load_config(config or data_file("config", "datagen.yaml"),
-                          {"render": {"width": 640, "height": 480, "crop": "full", "tool": tool}})
+                          {**(overrides or {}), "render": {"width": 640, "height": 480, "crop": "full", "tool": tool}})
         self.gen = SampleGenerator(prepare(cfg), seed)
 
     def make(self, index: int, q=None) -> dict:
@@ -336,6 +336,12 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             other_tools[other] = run_set(runtime, fitters, r_other, np.arange(n_tool), None, progress=progress)
             r_other.close()
 
+    # lighting: the same images again with every light casting shadows (the same scenes: the shadow draw is
+    # made either way), which a real cell has and the training renders may not
+    r_shadow = TestRenderer(tool, seed, overrides={"lights": {"shadow_prob": 1.0}})
+    shadowed = run_set(runtime, fitters, r_shadow, np.arange(n_tool), None, progress=progress)
+    r_shadow.close()
+
     report = {"model": model_path.name, "tool": tool, "keypoints": len(kp), "quick": quick, "seed": seed,
               "n_sweep": int(len(q_sweep)), "n_random": int(n_random), "sweep_step_deg": sweep_step,
               "modes": {}}
@@ -382,6 +388,9 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     report["tools"] = {"mode": "refine", "trained_with": tool, "images": n_tool,
                        "sets": {t: tool_summary(md, _head(s, n_tool), "refine")
                                 for t, s in {tool: rand, **other_tools}.items()}}
+    report["shadows"] = {"mode": "refine", "images": n_tool, "trained_shadow_prob": trained_shadow_prob(md),
+                         "sets": {"as configured": tool_summary(md, _head(rand, n_tool), "refine"),
+                                  "cast shadows": tool_summary(md, shadowed, "refine")}}
     report["view_angle"] = {"mode": "refine", **by_view_angle(
         twin_resolved_errors(md.robot, rand["q"]["refine"], rand["q_true"]),
         view_cosines(fitters["refine"], md.camera.T_base_camera, rand["q_true"]))}
@@ -400,6 +409,13 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
                         **{f"rand_q_{m}": rand["q"][m] for m in MODES},
                         **{f"rand_confidence_{m}": rand["confidence"][m] for m in MODES})
     return report
+
+
+def trained_shadow_prob(md) -> float | None:
+    """The share of training renders with cast shadows, as the model's metadata recorded its data (None: unknown)."""
+    cfg = (md.extra.get("training") or {}).get("datagen_config")
+    v = ((cfg or {}).get("lights") or {}).get("shadow_prob", 0.0 if cfg else None)  # the key came with its default 0
+    return None if v is None else float(v)
 
 
 def _head(s: dict, n: int) -> dict:
@@ -518,6 +534,22 @@ def markdown(r: dict) -> str:
                              ("RMSE, link visibility > 90 %", "gt90_rmse_twin_resolved_deg"),
                              ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")):
                 lines.append(f"| {label} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
+                             + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |"))
+    sh = r.get("shadows")
+    if sh:
+        trained = sh.get("trained_shadow_prob")
+        lines += ["", f"## With and without cast shadows ({sh['mode']})", "",
+                  f"The first {sh['images']} random images again, every light casting shadows (the same poses and "
+                  "scenes; " + ("the training renders had none" if trained == 0 else
+                                f"training renders with shadows: {trained:.0%}" if trained is not None else
+                                "the training data's shadows are not recorded") + "); joint angle errors in deg, "
+                  "wrist twin resolved unless said.", "",
+                  "| lighting | images | row | A1 | A2 | A3 | A4 | A5 | A6 | ADD mean (mm) |",
+                  "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, t in sh["sets"].items():
+            for row, key in (("RMSE", "random_rmse_twin_resolved_deg"), ("MAE", "random_mae_twin_resolved_deg"),
+                             ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")):
+                lines.append(f"| {name} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
                              + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |"))
     va = r.get("view_angle")
     if va:

@@ -11,6 +11,8 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
+
 from armpose_ros.metadata import ModelMetadata
 
 HEATMAP = ("a feature pyramid to 1/{s} of the input and, per viewpoint and keypoint, a heatmap and a depth map "
@@ -154,6 +156,17 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
             lines.append(f"| `{name}`{' (trained)' if name == tl['trained_with'] else ''} | "
                          + " | ".join(f"{v:.2f}" for v in t["random_rmse_twin_resolved_deg"])
                          + f" | {t['ADD_mean_mm']:.1f} |")
+    sh = ev.get("shadows")
+    if sh:  # the same images with every light casting shadows
+        lines += ["", f"With and without cast shadows ({sh['mode']}, the first {sh['images']} random images rendered "
+                  "again with every light casting shadows; RMSE / MAE in deg, wrist twin resolved):", "",
+                  "| lighting | A1 | A2 | A3 | A4 | A5 | A6 | ADD mean (mm) |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, t in sh["sets"].items():
+            lines.append(f"| {name} | " + " | ".join(
+                f"{a:.1f} / {b:.1f}" for a, b in zip(t["random_rmse_twin_resolved_deg"],
+                                                     t["random_mae_twin_resolved_deg"], strict=True))
+                         + f" | {t['ADD_mean_mm']:.1f} |")
     va = ev.get("view_angle")
     if va:  # the error by how the joint moves the arm relative to the line of sight
         lines += ["", f"By viewing direction ({va['mode']}, random set, wrist twin resolved; MAE in deg): abs cos "
@@ -170,11 +183,24 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
               "of sight (see the viewing-direction table); place the camera so the arm's usual working plane is "
               "seen side on.",
               "- Synthetic data only: not yet validated on real images.",
+              *(_shadow_limit(sh) if sh else []),
               "- Joint 6 is seen only through the tool; angles 360 deg apart look the same (the node tracks the "
               "previous estimate to pick the representative).", ""]
     if notes is not None:
         lines += [notes.read_text().rstrip(), ""]
     return "\n".join(lines)
+
+
+def _shadow_limit(sh: dict) -> list[str]:
+    """A Limits line when the model reads shadowed images clearly worse (joints 1-3 MAE up by more than a third)."""
+    a, b = (np.asarray(sh["sets"][k]["random_mae_twin_resolved_deg"][:3]) for k in ("as configured", "cast shadows"))
+    if not np.all(b > 1.33 * a):
+        return []
+    seen = sh.get("trained_shadow_prob")
+    return [f"- Cast shadows: the training renders had {'none' if seen == 0 else f'{seen:.0%}'}, and with every light "
+            f"casting shadows the joint 1-3 MAE goes from {' / '.join(f'{v:.1f}' for v in a)} to "
+            f"{' / '.join(f'{v:.1f}' for v in b)} deg (the lighting table above); a cell with hard shadows on the "
+            "arm needs a model trained with them."]
 
 
 def main(argv=None):

@@ -136,6 +136,7 @@ class LightConfig:
     directional_prob: float = 0.3
     color_temperature: float = 0.15  # max tint of a light away from white
     shadow_prob: float = 0.0  # shadows cost an extra pass per light; off by default
+    shadow_size: int = 1024  # shadow map resolution (texels per side): lower renders faster, with coarser edges
 
 
 @dataclass
@@ -400,6 +401,8 @@ def validate_config(cfg: DatagenConfig) -> DatagenConfig:
     _range(lc.specular, "lights.specular")
     _prob(lc.directional_prob, "lights.directional_prob")
     _prob(lc.shadow_prob, "lights.shadow_prob")
+    if not isinstance(lc.shadow_size, int) or isinstance(lc.shadow_size, bool) or lc.shadow_size < 16:
+        raise ConfigError(f"lights.shadow_size: an integer of at least 16 texels, got {lc.shadow_size!r}")
     _prob(lc.color_temperature, "lights.color_temperature")
 
     _bool(cfg.noise.enabled, "noise.enabled")
