@@ -66,6 +66,15 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
     rows = list(csv.DictReader((tmp_path / "log.csv").open()))
     assert len(rows) == 3 and float(rows[-1]["train_loss"]) < float(rows[0]["train_loss"])
     assert (tmp_path / "best.pt").is_file() and (tmp_path / "curves.png").stat().st_size > 1000
+    # a warm restart (--init) starts a new run at the checkpoint's validation error, not from scratch
+    best = min(float(r["val_error_mm"]) for r in rows)
+    warm_cfg = TrainConfig(epochs=1, batch=16, lr=1e-9, val_fraction=0.25)
+    train(images, tgt, R, z0, spec, net_cfg, warm_cfg, tmp_path / "warm", log=lambda *a: None,
+          init=tmp_path / "best.pt")
+    train(images, tgt, R, z0, spec, net_cfg, warm_cfg, tmp_path / "cold", log=lambda *a: None)
+    warm, cold = (float(next(csv.DictReader((tmp_path / d / "log.csv").open()))["val_error_mm"])
+                  for d in ("warm", "cold"))
+    assert abs(warm - best) < 0.01 * best and abs(warm - best) < 0.1 * abs(cold - best), (warm, best, cold)
 
     # a stage-1 model (random weights) with the default keypoints, then the fovea beside it
     desc, tool, cloud = kr6("gripper")

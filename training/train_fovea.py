@@ -104,7 +104,9 @@ def validate(net, imgs, tgt, R, z0, spec, batch: int = 256) -> dict:
 
 
 def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
-          resume: bool = False, log=print):
+          resume: bool = False, log=print, init: Path | None = None):
+    """Train into ``out_dir``; ``resume`` continues its ``last.pt``, ``init`` (a checkpoint of the same network)
+    starts from those weights with a fresh optimizer and schedule (ignored when resuming)."""
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
@@ -115,6 +117,9 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
     imgs, tgt = torch.from_numpy(images), torch.from_numpy(targets)
     Rt, zt = torch.from_numpy(R.astype(np.float32)), torch.from_numpy(z0.astype(np.float32))
     net = FoveaNet(net_cfg).to(memory_format=torch.channels_last)
+    if init is not None:
+        net.load_state_dict(torch.load(init, weights_only=False)["net"])
+        log(f"weights from {init}")
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
     steps_per_epoch, best = run.steps_per_epoch, run.best
@@ -220,6 +225,8 @@ def main(argv=None):
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--time-budget-min", type=float, default=0.0)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--init", type=Path, help="start from this checkpoint's weights (best.pt or <name>_fovea.pt) "
+                   "with a fresh schedule")
     p.add_argument("--stride", type=int, default=8, choices=(4, 8), help="feature stride of the coordinate head")
     a = p.parse_args(argv)
     t = time.time()
@@ -227,7 +234,7 @@ def main(argv=None):
     net_cfg = fovea_net_config(spec, len(sel), a.stride)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
                       time_budget_min=a.time_budget_min)
-    train(images, tgt, R, z0, spec, net_cfg, cfg, a.out, resume=a.resume)
+    train(images, tgt, R, z0, spec, net_cfg, cfg, a.out, resume=a.resume, init=a.init)
     (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
                                                        "net": net_cfg.to_dict(), "fovea": spec.to_dict(),
                                                        "keypoint_index": sel.tolist(), "data": str(a.data)},
