@@ -470,6 +470,15 @@ def _f(v, nd=1):
     return "–" if v is None else f"{v:.{nd}f}"
 
 
+def _summary_rows(label: str, t: dict, gt90: bool) -> list[str]:
+    """Markdown rows of one :func:`tool_summary` (one row per figure, ADD beside the RMSE)."""
+    rows = [("RMSE", "random_rmse_twin_resolved_deg"), ("MAE", "random_mae_twin_resolved_deg"),
+            *([("RMSE, link visibility > 90 %", "gt90_rmse_twin_resolved_deg")] if gt90 else []),
+            ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")]
+    return [f"| {label} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
+            + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |") for row, key in rows]
+
+
 def markdown(r: dict) -> str:
     lines = [f"# Evaluation of `{r['model']}`", "",
              f"Tool `{r['tool']}`, {r['keypoints']} keypoints; {r['n_sweep']} sweep images "
@@ -530,11 +539,7 @@ def markdown(r: dict) -> str:
                   "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
         for name, t in tl["sets"].items():
             label = f"`{name}`" + (" (trained)" if name == tl["trained_with"] else "")
-            for row, key in (("RMSE", "random_rmse_twin_resolved_deg"), ("MAE", "random_mae_twin_resolved_deg"),
-                             ("RMSE, link visibility > 90 %", "gt90_rmse_twin_resolved_deg"),
-                             ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")):
-                lines.append(f"| {label} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
-                             + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |"))
+            lines += _summary_rows(label, t, gt90=True)
     sh = r.get("shadows")
     if sh:
         trained = sh.get("trained_shadow_prob")
@@ -547,10 +552,7 @@ def markdown(r: dict) -> str:
                   "| lighting | images | row | A1 | A2 | A3 | A4 | A5 | A6 | ADD mean (mm) |",
                   "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
         for name, t in sh["sets"].items():
-            for row, key in (("RMSE", "random_rmse_twin_resolved_deg"), ("MAE", "random_mae_twin_resolved_deg"),
-                             ("median, plain", "random_median_deg"), ("mean confidence", "confidence_mean")):
-                lines.append(f"| {name} | {t['images']} | {row} | " + " | ".join(_f(v, 2) for v in t[key])
-                             + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |"))
+            lines += _summary_rows(name, t, gt90=False)
     va = r.get("view_angle")
     if va:
         lines += ["", f"## Error by viewing direction ({va['mode']}, random set, wrist twin resolved)", "",
