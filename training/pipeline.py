@@ -59,7 +59,11 @@ def main(argv=None):
                    help="fovea training images (100k: about 10 min to render); 0: no fovea stage")
     p.add_argument("--fovea-minutes", type=float, default=28.0, help="training budget of the fovea's network")
     p.add_argument("--fovea-data", type=Path, default=None, help="fovea dataset folder (default: data/fovea_<tool>)")
+    p.add_argument("--shadow-prob", type=float, default=0.0,
+                   help="share of both stages' renders with cast shadows (at 256 shadow-map texels; a shadowed "
+                        "render costs about 2x); 0: none, as the shipped model")
     a = p.parse_args(argv)
+    lights = lights_overrides(a)
 
     from .datagen import generate
     from .export import build_metadata, export_onnx
@@ -80,7 +84,7 @@ def main(argv=None):
     run = a.out or SOURCE_ROOT / "runs" / name
     t0 = time.time()
     manifest = generate(data, a.count, seed=a.seed, workers=a.workers, resume=True,
-                        overrides={"render": {"tool": a.tool, "supersample": 2}})
+                        overrides={"render": {"tool": a.tool, "supersample": 2}, **lights})
     t_data = time.time() - t0
     if t_data < 60 and manifest.get("generation"):  # an existing dataset was reused: report how long it took
         t_data = float(manifest["generation"]["seconds"])
@@ -134,6 +138,11 @@ def main(argv=None):
         print(markdown(r))
 
 
+def lights_overrides(a) -> dict:
+    """The datagen overrides for ``--shadow-prob`` (nothing at 0: the configured lights)."""
+    return {"lights": {"shadow_prob": a.shadow_prob, "shadow_size": 256}} if a.shadow_prob > 0 else {}
+
+
 def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds: float) -> None:
     """Render the fovea's data, train its network and export it beside the main model (updating the metadata)."""
     import torch
@@ -150,7 +159,7 @@ def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds:
     manifest = generate(fdata, a.fovea_count, seed=a.seed, workers=a.workers, resume=True,
                         overrides={"render": {"tool": a.tool, "supersample": 2, "width": size, "height": size},
                                    "fovea": {"enabled": True, "size": size},
-                                   "distractors": {"occluder_prob": 0.3}})
+                                   "distractors": {"occluder_prob": 0.3}, **lights_overrides(a)})
     t_data = time.time() - t0
     if t_data < 60 and manifest.get("generation"):
         t_data = float(manifest["generation"]["seconds"])

@@ -191,6 +191,9 @@ class Run:
         """Warm-up then cosine decay on the fraction of the run done (steps, or wall time with a time budget);
         with ``resume``, continue from ``out_dir/last.pt`` (weights, optimizer, epoch, elapsed time)."""
         steps = n_train // cfg.batch
+        if steps == 0:
+            raise ValueError(f"{n_train} training images are fewer than one batch of {cfg.batch}: render more "
+                             "or train with a smaller --batch")
         start_epoch, best, elapsed_before = 0, math.inf, 0.0
         ckpt = out_dir / "last.pt"
         if resume and ckpt.is_file():

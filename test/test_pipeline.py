@@ -1,0 +1,34 @@
+"""The documented training command end to end at toy sizes: both stages' data, training, export, and the record."""
+import json
+
+import pytest
+
+
+@pytest.mark.slow
+def test_pipeline_trains_exports_and_records_its_shadows(tmp_path, monkeypatch):
+    from armpose_ros.estimator import Estimator
+    from training.evaluate import trained_shadow_prob
+    from training.pipeline import main
+
+    monkeypatch.setenv("ARMPOSE_NO_REEXEC", "1")  # the command restarts itself with malloc settings otherwise
+    models = tmp_path / "models"
+    main(["--count", "80", "--train-minutes", "0.05", "--fovea-count", "80", "--fovea-minutes", "0.02",
+          "--calib-images", "0", "--skip-eval", "--workers", "1", "--shadow-prob", "0.5", "--name", "tiny",
+          "--data", str(tmp_path / "data"), "--fovea-data", str(tmp_path / "fovea"), "--out", str(tmp_path / "run"),
+          "--model-dir", str(models)])
+    for d in ("data", "fovea"):  # both stages' renders were made with the shadows asked for
+        lights = json.loads((tmp_path / d / "manifest.json").read_text())["config"]["lights"]
+        assert (lights["shadow_prob"], lights["shadow_size"]) == (0.5, 256)
+    est = Estimator.load(models / "tiny.onnx")  # the runtime loads both stages
+    assert est.runtime.fovea is not None
+    assert trained_shadow_prob(est.runtime.metadata) == 0.5  # the metadata says what the model saw
+
+
+def test_fewer_images_than_a_batch_is_a_clear_error(tmp_path):
+    import torch
+
+    from training.train import Run, TrainConfig
+
+    net = torch.nn.Linear(2, 2)
+    with pytest.raises(ValueError, match="7 training images are fewer than one batch of 64"):
+        Run.start(net, torch.optim.SGD(net.parameters(), lr=0.1), TrainConfig(batch=64), tmp_path, 7, False)
