@@ -63,7 +63,6 @@ def main(argv=None):
                    help="share of both stages' renders with cast shadows (at 256 shadow-map texels; a shadowed "
                         "render costs about 2x); 0: none, as the shipped model")
     a = p.parse_args(argv)
-    lights = lights_overrides(a)
 
     from .datagen import generate
     from .export import build_metadata, export_onnx
@@ -84,7 +83,7 @@ def main(argv=None):
     run = a.out or SOURCE_ROOT / "runs" / name
     t0 = time.time()
     manifest = generate(data, a.count, seed=a.seed, workers=a.workers, resume=True,
-                        overrides={"render": {"tool": a.tool, "supersample": 2}, **lights})
+                        overrides={"render": {"tool": a.tool, "supersample": 2}, **lights_overrides(a)})
     t_data = time.time() - t0
     if t_data < 60 and manifest.get("generation"):  # an existing dataset was reused: report how long it took
         t_data = float(manifest["generation"]["seconds"])

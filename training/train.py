@@ -231,9 +231,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     if net_cfg.head != "regression" and geometry is None:
         raise ValueError(f"the {net_cfg.head} head needs the camera geometry (train.lift_geometry)")
     net = build_network(net_cfg, geometry, mean, std).to(memory_format=torch.channels_last)
-    if init is not None:
-        net.load_state_dict(torch.load(init, weights_only=False)["net"])
-        log(f"weights from {init}")
+    warm_start(net, init, log)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
     steps_per_epoch, best = run.steps_per_epoch, run.best
@@ -292,6 +290,14 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     state = torch.load(out_dir / "best.pt", weights_only=False)
     net.load_state_dict(state["net"])
     return net.eval()
+
+
+def warm_start(net, init: Path | None, log=print) -> None:
+    """``--init``: load a checkpoint's weights (``{"net": state_dict}``, best.pt or an exported run's .pt) into
+    ``net``; the optimizer and schedule start fresh.  Nothing when ``init`` is None."""
+    if init is not None:
+        net.load_state_dict(torch.load(init, weights_only=False)["net"])
+        log(f"weights from {init}")
 
 
 def point_loss(pred: torch.Tensor, y: torch.Tensor, hard_weight: float = 0.0) -> torch.Tensor:

@@ -36,6 +36,7 @@ from .train import (
     setup_targets,
     split_indices,
     to_input,
+    warm_start,
     write_csv_row,
 )
 
@@ -117,9 +118,7 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
     imgs, tgt = torch.from_numpy(images), torch.from_numpy(targets)
     Rt, zt = torch.from_numpy(R.astype(np.float32)), torch.from_numpy(z0.astype(np.float32))
     net = FoveaNet(net_cfg).to(memory_format=torch.channels_last)
-    if init is not None:
-        net.load_state_dict(torch.load(init, weights_only=False)["net"])
-        log(f"weights from {init}")
+    warm_start(net, init, log)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
     steps_per_epoch, best = run.steps_per_epoch, run.best
