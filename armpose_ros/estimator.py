@@ -27,6 +27,11 @@ from .inference import ModelFiles, PerspectiveGeneratorRuntime
 from .kinematics import wrap_angle
 from .metadata import ModelMetadata
 
+# how far (m) the first stage's wrist may have moved since the previous frame for the fovea read at the previous
+# frame's anchor to be kept: a third of the anchor error the fovea is trained with (about 3 cm across the view,
+# 6 cm in depth), so an overlapped read sees what the sequential one would
+OVERLAP_TOLERANCE_M = 0.01
+
 
 class ModelError(RuntimeError):
     """The model cannot be used (missing, unreadable, for another robot or camera)."""
@@ -45,6 +50,7 @@ class Estimate:
     timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     iterations: int = 0
     mode: str = ""
+    fovea_overlapped: bool = False  # the fovea was read beside the first stage, at the previous frame's anchor
 
 
 @dataclass(frozen=True)
@@ -80,7 +86,7 @@ class Estimator:
     """Image -> :class:`Estimate`.  Build with :meth:`load`, or from a runtime (and a fitter)."""
 
     def __init__(self, runtime: PerspectiveGeneratorRuntime, fitter=None, fit_mode: str = "refine",
-                 track: bool = True):
+                 track: bool = True, overlap_fovea: bool = False, overlap_tolerance_m: float = OVERLAP_TOLERANCE_M):
         self.runtime = runtime
         md = runtime.metadata
         self.metadata: ModelMetadata = md
@@ -93,6 +99,12 @@ class Estimator:
         self.track = track  # resolve the periodic joints (a4, a6) nearest the previous estimate
         self._q_prev: np.ndarray | None = None
         self._T_V = md.T_V
+        # the fovea read beside the first stage, at the previous frame's anchor (see estimate)
+        self.overlap_fovea = bool(overlap_fovea)
+        self.overlap_tolerance_m = float(overlap_tolerance_m)
+        self._anchor_prev: np.ndarray | None = None  # the previous frame's fovea anchor (camera frame, m)
+        self._anchor_still = False  # it moved less than overlap_tolerance_m from the frame before
+        self._pool = None
 
     # --- what the node needs to know -------------------------------------------------
     @property
@@ -117,7 +129,8 @@ class Estimator:
 
     @staticmethod
     def load(onnx_path, threads: int = 1, fit_mode: str = "refine", joint_names=None, robot_name: str = "",
-             camera: CameraModel | None = None, camera_tolerance: CameraTolerance = CameraTolerance()) -> Estimator:
+             camera: CameraModel | None = None, camera_tolerance: CameraTolerance = CameraTolerance(),
+             overlap_fovea: bool = False) -> Estimator:
         """Load ``<name>.onnx`` + ``<name>.json`` and check them; raises :class:`ModelError` with the reason."""
         files = ModelFiles.beside(Path(onnx_path))
         if not files.onnx.is_file():
@@ -140,7 +153,7 @@ class Estimator:
         except (OSError, ValueError) as e:
             raise ModelError(str(e)) from e
         try:
-            return Estimator(runtime, fit_mode=fit_mode)
+            return Estimator(runtime, fit_mode=fit_mode, overlap_fovea=overlap_fovea)
         except ValueError as e:
             raise ModelError(f"model {files.onnx.name}: keypoints unusable for fitting: {e}") from e
 
@@ -150,13 +163,31 @@ class Estimator:
         t0 = time.perf_counter()
         x = self.runtime.preprocess(image_rgb)
         t1 = time.perf_counter()
+        fovea = getattr(self.runtime, "fovea", None)  # a runtime without a second stage (or a test double)
+        ahead = anchor = None
+        if fovea is not None and self.overlap_fovea and self.track and self._anchor_still:
+            # the wrist stood (nearly) still at the last frame: read the fovea where the previous frame's first stage
+            # put it, on the other core, while the first stage runs; kept if this frame's first stage puts the wrist
+            # within overlap_tolerance_m of there, else read again (so a moving wrist costs no wasted reads)
+            anchor = self._anchor_prev
+            ahead = self._executor().submit(fovea.read, [image_rgb], anchor[None])
         clouds = self.runtime.run(x)[0]  # (n, m, 3) in the viewpoint frames
         t2 = time.perf_counter()
         P = self.fitter.average_views(clouds, self._T_V)
         t_f = time.perf_counter()
-        fovea = getattr(self.runtime, "fovea", None)  # a runtime without a second stage (or a test double)
+        overlapped = False
         if fovea is not None:
-            P = fovea.refine([image_rgb], P[None])[0][0]
+            A = fovea.anchors(P[None])
+            if ahead is not None and np.linalg.norm(A[0] - anchor) <= self.overlap_tolerance_m:
+                X, overlapped = ahead.result()[0], True
+            else:  # first frame, or the wrist moved: read it where this frame's first stage puts it
+                if ahead is not None:
+                    ahead.result()
+                X = fovea.read([image_rgb], A)[0]
+            P[fovea.index] = X[0]
+            self._anchor_still = bool(self._anchor_prev is not None
+                                      and np.linalg.norm(A[0] - self._anchor_prev) <= self.overlap_tolerance_m)
+            self._anchor_prev = A[0]
         t_fovea = time.perf_counter() - t_f
         mask = np.isfinite(P).all(axis=1)
         q_ref = self._q_prev if (self.track and self._q_prev is not None) else None
@@ -167,6 +198,7 @@ class Estimator:
         return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
                         points=P, residual=np.asarray(res.residual), stamp=stamp,
                         timings={"preprocess": t1 - t0, "onnx": t2 - t1, "fovea": t_fovea, "fit": t3 - t2 - t_fovea},
+                        fovea_overlapped=overlapped,
                         iterations=int(res.iterations), mode=str(res.mode))
 
     def _continuous(self, q: np.ndarray) -> np.ndarray:
@@ -181,5 +213,20 @@ class Estimator:
         d = np.abs(wrap_angle(q - self._q_prev))[3:].max()
         return tw if np.abs(wrap_angle(tw - self._q_prev))[3:].max() < d else q
 
+    def _executor(self):
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="armpose_fovea")
+        return self._pool
+
     def reset(self) -> None:
         self._q_prev = None
+        self._anchor_prev, self._anchor_still = None, False
+
+    def close(self) -> None:
+        """Stop the fovea's worker thread (overlap_fovea); the estimator still works, sequentially, after."""
+        self.overlap_fovea = False
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)

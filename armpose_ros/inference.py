@@ -63,26 +63,35 @@ class FoveaRuntime:
             raise ValueError(f"{path}: output shape {out.shape} does not match the metadata's "
                              f"{len(self.index)} fovea keypoints x 3")
 
+    def anchors(self, P_base: np.ndarray) -> np.ndarray:
+        """Where the fovea of each predicted cloud (B, m, 3) looks: the centroid of its wrist keypoints, (B, 3) in
+        the camera frame."""
+        A = self.metadata.camera.to_camera(np.asarray(P_base)[:, self.index].mean(axis=1))
+        A[:, 2] = np.maximum(A[:, 2], 0.3)  # a first stage gone wild still gives a fovea in front of the camera
+        return A
+
     def views(self, P_base: np.ndarray) -> list[FoveaView]:
         """The fovea of each predicted cloud (B, m, 3): looking at the centroid of its wrist keypoints."""
-        cam = self.metadata.camera
-        A = cam.to_camera(np.asarray(P_base)[:, self.index].mean(axis=1))
-        A[:, 2] = np.maximum(A[:, 2], 0.3)  # a first stage gone wild still gives a fovea in front of the camera
-        return [FoveaView.at(self.spec, a) for a in A]
+        return [FoveaView.at(self.spec, a) for a in self.anchors(P_base)]
 
-    def refine(self, images_rgb, P_base: np.ndarray) -> tuple[np.ndarray, list[FoveaView]]:
-        """Full camera images (B of (H, W, 3) uint8) and first-stage clouds (B, m, 3) in the base frame -> the
-        clouds with the fovea's keypoints replaced by its reading (and the foveas used)."""
+    def read(self, images_rgb, anchors) -> tuple[np.ndarray, list[FoveaView]]:
+        """Full camera images (B of (H, W, 3) uint8) and fovea anchors (B, 3, camera frame) -> the fovea's
+        keypoints (B, k, 3) in the base frame (and the foveas used)."""
         md, cam = self.metadata, self.metadata.camera
-        P = np.array(P_base, dtype=float, copy=True)
-        views = self.views(P)
+        views = [FoveaView.at(self.spec, a) for a in np.asarray(anchors, dtype=float)]
         x = np.concatenate([normalize(sample_fovea(img, cam, v, self.spec.size), md.input.mean, md.input.std)
                             for img, v in zip(images_rgb, views, strict=True)])
         uvdz = self.session.run([self.output_name], {self.input_name: x})[0].astype(np.float64)
         T = cam.T_base_camera
-        for b, v in enumerate(views):
-            X = v.lift(uvdz[b, :, :2], uvdz[b, :, 2])
-            P[b, self.index] = X @ T[:3, :3].T + T[:3, 3]
+        X = np.stack([v.lift(uvdz[b, :, :2], uvdz[b, :, 2]) for b, v in enumerate(views)])
+        return X @ T[:3, :3].T + T[:3, 3], views
+
+    def refine(self, images_rgb, P_base: np.ndarray) -> tuple[np.ndarray, list[FoveaView]]:
+        """Full camera images (B of (H, W, 3) uint8) and first-stage clouds (B, m, 3) in the base frame -> the
+        clouds with the fovea's keypoints replaced by its reading (and the foveas used)."""
+        P = np.array(P_base, dtype=float, copy=True)
+        X, views = self.read(images_rgb, self.anchors(P))
+        P[:, self.index] = X
         return P, views
 
 

@@ -73,12 +73,40 @@ def render_images(n: int = 16) -> list[np.ndarray]:
     return [cv2.cvtColor(cv2.imread(str(f), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in files[:n]]
 
 
+DEMO_BAG = ROOT / "data" / "bags" / "demo"  # made by `make demo` (training.demo)
+
+
+def sequence_images(bag: Path = DEMO_BAG, n: int = 64) -> list[np.ndarray]:
+    """The first ``n`` camera frames of a scenario bag (the demo bag by default): a continuous 30 Hz sequence, as a
+    camera gives, where the random renders jump from pose to pose every frame."""
+    from rosbags.highlevel import AnyReader
+
+    from armpose_ros.image_decode import decode_image
+
+    if not bag.exists():
+        sys.exit(f"no bag at {bag}: run `make demo` (or python -m training.demo) first")
+    out = []
+    with AnyReader([bag]) as r:
+        cons = [c for c in r.connections if c.msgtype == "sensor_msgs/msg/Image"]
+        for c, _t, raw in r.messages(connections=cons):
+            m = r.deserialize(raw, c.msgtype)
+            out.append(decode_image(m.encoding, m.width, m.height, m.step, m.is_bigendian, m.data))
+            if len(out) >= n:
+                break
+    if not out:
+        sys.exit(f"{bag} holds no images")
+    return out
+
+
 def load_images(spec: str | None, n: int = 8) -> list[np.ndarray]:
-    """``rendered`` (the default): renders of the arm; ``noise``: synthetic noise; else a glob of 640x480 images."""
+    """``rendered`` (the default): renders of the arm at random poses; ``sequence``: the demo bag's first frames;
+    ``noise``: synthetic noise; else a glob of 640x480 images."""
     import cv2
 
     if spec in (None, "rendered"):
         return render_images()
+    if spec == "sequence":
+        return sequence_images()
     if spec != "noise":
         files = sorted(glob.glob(spec))
         if not files:
@@ -211,6 +239,7 @@ def run(args) -> dict:
 
     rclpy.init()
     params = [Parameter("model_path", value=str(args.model)), Parameter("onnx_threads", value=args.threads),
+              Parameter("overlap_fovea", value=args.overlap_fovea == "on"),
               Parameter("fit_mode", value=args.fit_mode), Parameter("image_reliability", value=args.reliability)]
     node = EstimatorNode(frame_hook=hook, parameter_overrides=params)
     if not node.ready:
@@ -278,8 +307,10 @@ def run(args) -> dict:
         "settings": {"frames": args.frames, "warmup": args.warmup, "rate_hz": args.rate, "threads": args.threads,
                      "fit_mode": args.fit_mode, "image": "640x480 rgb8", "image_qos": args.reliability,
                      "dds_profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"),
-                     "images": args.images, "debug_subscriber": args.debug_subscriber},
+                     "images": args.images, "debug_subscriber": args.debug_subscriber,
+                     "overlap_fovea": args.overlap_fovea == "on"},
         "stages_ms": stages,
+        "fovea_overlapped_frames": int(sum(bool(r.get("fovea_overlapped")) for r in recs)),
         "fit_split_ms": split,
         "node_latency_ms": {"p50": pct(inside, 50), "p99": pct(inside, 99)},
         "end_to_end_ms": {"p50": pct(e2e, 50), "p99": pct(e2e, 99), "max": float(e2e.max()), "frames": int(len(e2e)),
@@ -308,7 +339,8 @@ def markdown(r: dict) -> str:
         f"Model `{r['model']['name']}` ({r['model']['path']}"
         f"{'' if r['model']['shipped'] else ', NOT the shipped model'}),"
         f" {r['settings']['frames']} frames of {r['settings']['image']} at {r['settings']['rate_hz']} Hz"
-        f" ({r['settings']['images']}), onnxruntime threads {r['settings']['threads']}, fit mode"
+        f" ({r['settings']['images']}), onnxruntime threads {r['settings']['threads']}"
+        f"{', fovea overlapped' if r['settings'].get('overlap_fovea') else ''}, fit mode"
         f" `{r['settings']['fit_mode']}`; {r['machine']['cpus']} CPUs, {r['machine']['platform']}; {r['date']}.",
         "",
         "| stage | p50 (ms) | p99 (ms) |",
@@ -340,7 +372,9 @@ def markdown(r: dict) -> str:
         f"**{'no growing backlog' if sus['no_growing_backlog'] else 'BACKLOG GROWS'}** (criterion: trend below one "
         f"frame period per 100 frames, last-third p99 below three periods).",
         "",
-        f"Frames over {t['e2e_p99_ms']:.0f} ms end to end: {e.get('over_p99_target', '?')} of {e.get('frames', '?')}.",
+        f"Frames over {t['e2e_p99_ms']:.0f} ms end to end: {e.get('over_p99_target', '?')} of {e.get('frames', '?')}"
+        + (f"; the fovea was read beside the first stage in {r['fovea_overlapped_frames']} of them all."
+           if r["settings"].get("overlap_fovea") else "."),
         "",
     ]
     st = r["machine"].get("scheduling_stalls_before_run")
@@ -370,11 +404,15 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=int(PARAMETERS["onnx_threads"][0]),
                     help="onnxruntime intra-op threads (default: the node's)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
+    ap.add_argument("--overlap-fovea", choices=["on", "off"],
+                    default="on" if PARAMETERS["overlap_fovea"][0] else "off",
+                    help="the node's overlap_fovea parameter (default: the node's)")
     ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
                     help="the node's image subscription QoS (its image_reliability parameter)")
     ap.add_argument("--images", default="rendered",
-                    help="rendered (default: 16 renders of the arm, cached under data/bench/), noise, or a glob of "
-                         "640x480 images to cycle")
+                    help="rendered (default: 16 renders of the arm at random poses, cached under data/bench/), "
+                         "sequence (the demo bag's first 64 frames: continuous motion), noise, or a glob of 640x480 "
+                         "images to cycle")
     ap.add_argument("--debug-subscriber", action="store_true", help="also subscribe ~/debug_image and ~/points")
     ap.add_argument("--stall-probe-s", type=float, default=10.0,
                     help="seconds of measuring the machine's own scheduling stalls before the run (0: skip)")

@@ -50,6 +50,10 @@ armpose_estimator:
     # onnxruntime intra-op threads; they do not busy-wait between frames (benchmarks/node_latency.py,
     # shipped model: end-to-end p50 19 ms with 2 threads, 22 ms with 1; 48 ms with 2 spinning threads).
     onnx_threads: 2
+    # While the wrist stands nearly still, the wrist fovea is read at the previous frame's anchor beside
+    # the first stage and kept when this frame's first stage agrees within 1 cm; otherwise, and with false,
+    # the two run one after the other (rendered 30 Hz sequences: half the frames, 1.5-2 ms less a frame).
+    overlap_fovea: true
     fit_mode: refine                    # paper | refine
     # reliable | best_effort. A reliable subscription needs a reliable publisher (image_transport's
     # default); best_effort matches any publisher, but Fast DDS with its default configuration loses

@@ -557,7 +557,7 @@ def test_parameters_are_declared_with_descriptions_and_int_for_float_is_accepted
     assert node.monitor.config.warn_deg == (3.0, 3.0, 4.0, 6.0, 6.0, 12.0)
     for name in ("model_path", "camera_config", "encoder_joint_names", "sync_tolerance_s", "error_threshold_deg",
                  "persistence_s", "clear_time_s", "min_confidence", "diagnostics_period_s", "onnx_threads",
-                 "image_reliability", "publish_debug_image", "publish_points"):
+                 "overlap_fovea", "image_reliability", "publish_debug_image", "publish_points"):
         d = node.describe_parameter(name)
         assert d.description and d.read_only
 

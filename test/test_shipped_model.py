@@ -88,3 +88,36 @@ def test_mismatched_model_files_fail_clearly(tmp_path):
     onnx.write_bytes(MODEL.read_bytes()[:1000])
     with pytest.raises((ModelError, ValueError), match="cannot load ONNX model"):
         Estimator.load(onnx)
+
+
+def test_overlapped_fovea_is_kept_only_while_the_wrist_stands_still():
+    """overlap_fovea reads the fovea beside the first stage at the previous frame's anchor; the read is kept only
+    after a frame in which the wrist stood still and when this frame's first stage agrees within the tolerance,
+    and then it is what the one-after-the-other path reads (same anchor); otherwise the fovea is read again."""
+    from training.evaluate import TestRenderer
+
+    r = TestRenderer("gripper", 7_777_001)
+    try:
+        a, b = r.make(0)["image"], r.make(1)["image"]
+    finally:
+        r.close()
+    seq = Estimator.load(MODEL, threads=1)
+    ovl = Estimator.load(MODEL, threads=1, overlap_fovea=True)
+    untracked = Estimator.load(MODEL, threads=1, overlap_fovea=True)
+    untracked.track = False  # independent images: a previous frame says nothing about this one
+    flags = []
+    try:
+        for img in [a, a, a, b, b, a]:
+            e_seq, e_ovl = seq.estimate(img), ovl.estimate(img)
+            flags.append(e_ovl.fovea_overlapped)
+            np.testing.assert_allclose(e_ovl.points, e_seq.points, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(e_ovl.q, e_seq.q, rtol=0, atol=1e-9)
+            assert not untracked.estimate(img).fovea_overlapped
+        ovl.reset()  # a new sequence: nothing is read ahead until the wrist has stood still again
+        assert not ovl.estimate(a).fovea_overlapped and not ovl.estimate(a).fovea_overlapped
+        assert ovl.estimate(a).fovea_overlapped
+    finally:
+        ovl.close()
+        untracked.close()
+    assert flags == [False, False, True, False, False, False]
+    assert ovl.estimate(a).q.shape == (6,)  # still usable after close

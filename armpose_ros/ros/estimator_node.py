@@ -78,7 +78,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
     "input_problem_hold_s": (5.0, "an input problem (bad image, bad joint_states, ...) keeps the pipeline at "
                                   "WARN for this long (s)"),
-    "onnx_threads": (2, "onnxruntime intra-op threads (they do not busy-wait between frames)"),
+    "onnx_threads": (2, "onnxruntime intra-op threads of each network (they do not busy-wait between frames)"),
+    "overlap_fovea": (True, "while the wrist stands nearly still, read the wrist fovea at the previous frame's "
+                            "anchor beside the first stage (two cores at once) and keep it only if this frame's "
+                            "first stage agrees within 1 cm; false: always one after the other"),
     "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
                            "least squares)"),
     "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
@@ -232,6 +235,7 @@ class EstimatorNode(Node):
                 self.model_path, note = (p["model_path"], "") if p["model_path"] else default_file(*DEFAULT_MODEL)
                 try:
                     estimator = Estimator.load(self.model_path, threads=int(p["onnx_threads"]),
+                                               overlap_fovea=bool(p["overlap_fovea"]),
                                                fit_mode=str(p["fit_mode"]), joint_names=self.joint_names,
                                                robot_name=str(p["robot_name"]), camera=self.camera)
                 except ModelError as e:
@@ -406,7 +410,8 @@ class EstimatorNode(Node):
         if self._frame_hook is not None:
             self._frame_hook({"stamp": stamp, "arrival": arrival, "published": published, "done": done,
                               "latency": published - arrival, "timings": timings, "dropped": self.counts["dropped"],
-                              "compared": enc is not None})
+                              "compared": enc is not None,
+                              "fovea_overlapped": bool(getattr(est, "fovea_overlapped", False))})
         if self._dirty:  # a level may have changed: publish at once (the timer covers the rest)
             self._dirty = False
             self._maybe_publish_diagnostics()
@@ -570,6 +575,9 @@ class EstimatorNode(Node):
         self._timer.cancel()
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=5.0)
+        close = getattr(self.estimator, "close", None)  # the fovea's worker thread (overlap_fovea)
+        if callable(close):
+            close()
         return super().destroy_node()
 
 
