@@ -373,7 +373,8 @@ def markdown(r: dict) -> str:
         f"frame period per 100 frames, last-third p99 below three periods).",
         "",
         f"Frames over {t['e2e_p99_ms']:.0f} ms end to end: {e.get('over_p99_target', '?')} of {e.get('frames', '?')}"
-        + (f"; the fovea was read beside the first stage in {r['fovea_overlapped_frames']} of them all."
+        + (f"; the fovea was read beside the first stage in {r['fovea_overlapped_frames']} of the "
+           f"{e.get('frames', '?')} frames."
            if r["settings"].get("overlap_fovea") else "."),
         "",
     ]
