@@ -5,7 +5,9 @@ Pure Python (numpy, onnxruntime, scipy), no rclpy.  One frame goes through
 1. **preprocess**: the fixed workspace crop, resize and normalization of the model metadata;
 2. **onnx**: the perspective generator, n clouds in the viewpoint frames;
 3. **fovea** (when the model has one): the wrist keypoints read again in a full-resolution view
-   of the wrist (:mod:`armpose_ros.fovea`);
+   of the wrist (:mod:`armpose_ros.fovea`); with ``overlap_fovea``, while the wrist stands still, read
+   in a worker thread at the previous frame's anchor during step 2 (two networks on two cores) and
+   kept only if this frame's first stage agrees within ``OVERLAP_TOLERANCE_M``;
 4. **fit**: :class:`armpose_ros.fitting.PoseFitter` (average the views into ``P_predict``, the
    paper's joint-by-joint estimator, the optimizer that drops false points, and, in ``refine``
    mode, a robust joint least squares), giving angles, confidence and the kept points.
