@@ -166,13 +166,12 @@ class Estimator:
         x = self.runtime.preprocess(image_rgb)
         t1 = time.perf_counter()
         fovea = getattr(self.runtime, "fovea", None)  # a runtime without a second stage (or a test double)
-        ahead = anchor = None
+        ahead = None
         if fovea is not None and self.overlap_fovea and self.track and self._anchor_still:
             # the wrist stood (nearly) still at the last frame: read the fovea where the previous frame's first stage
             # put it, on the other core, while the first stage runs; kept if this frame's first stage puts the wrist
             # within overlap_tolerance_m of there, else read again (so a moving wrist costs no wasted reads)
-            anchor = self._anchor_prev
-            ahead = self._executor().submit(fovea.read, [image_rgb], anchor[None])
+            ahead = self._executor().submit(fovea.read, [image_rgb], self._anchor_prev[None])
         clouds = self.runtime.run(x)[0]  # (n, m, 3) in the viewpoint frames
         t2 = time.perf_counter()
         P = self.fitter.average_views(clouds, self._T_V)
@@ -180,16 +179,16 @@ class Estimator:
         overlapped = False
         if fovea is not None:
             A = fovea.anchors(P[None])
-            if ahead is not None and np.linalg.norm(A[0] - anchor) <= self.overlap_tolerance_m:
+            prev = self._anchor_prev
+            still = prev is not None and np.linalg.norm(A[0] - prev) <= self.overlap_tolerance_m
+            if ahead is not None and still:
                 X, overlapped = ahead.result()[0], True
             else:  # first frame, or the wrist moved: read it where this frame's first stage puts it
                 if ahead is not None:
                     ahead.result()
                 X = fovea.read([image_rgb], A)[0]
             P[fovea.index] = X[0]
-            self._anchor_still = bool(self._anchor_prev is not None
-                                      and np.linalg.norm(A[0] - self._anchor_prev) <= self.overlap_tolerance_m)
-            self._anchor_prev = A[0]
+            self._anchor_still, self._anchor_prev = bool(still), A[0]
         t_fovea = time.perf_counter() - t_f
         mask = np.isfinite(P).all(axis=1)
         q_ref = self._q_prev if (self.track and self._q_prev is not None) else None

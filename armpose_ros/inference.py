@@ -70,10 +70,6 @@ class FoveaRuntime:
         A[:, 2] = np.maximum(A[:, 2], 0.3)  # a first stage gone wild still gives a fovea in front of the camera
         return A
 
-    def views(self, P_base: np.ndarray) -> list[FoveaView]:
-        """The fovea of each predicted cloud (B, m, 3): looking at the centroid of its wrist keypoints."""
-        return [FoveaView.at(self.spec, a) for a in self.anchors(P_base)]
-
     def read(self, images_rgb, anchors) -> tuple[np.ndarray, list[FoveaView]]:
         """Full camera images (B of (H, W, 3) uint8) and fovea anchors (B, 3, camera frame) -> the fovea's
         keypoints (B, k, 3) in the base frame (and the foveas used)."""
