@@ -156,18 +156,24 @@ class Replayer:
         self._stop.set()
 
     # --- playback -------------------------------------------------------------------------------
-    def _clock_loop(self):
+    def _publish_clock(self) -> bool:
+        """/clock = the bag time now; False once the context went down."""
         from builtin_interfaces.msg import Time
         from rosgraph_msgs.msg import Clock
 
+        ns = self.bag_now_ns()
+        msg = Clock()
+        msg.clock = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        try:
+            self._clock_pub.publish(msg)
+        except Exception:  # the context went down
+            return False
+        return True
+
+    def _clock_loop(self):
         nxt = time.monotonic()
         while not self._stop.is_set():
-            ns = self.bag_now_ns()
-            msg = Clock()
-            msg.clock = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-            try:
-                self._clock_pub.publish(msg)
-            except Exception:  # the context went down
+            if not self._publish_clock():
                 return
             nxt += self._clock_period
             if not sleep_until(nxt, self._stop):
@@ -211,6 +217,9 @@ class Replayer:
             self._stop.set()
             if self._clock_thread is not None:
                 self._clock_thread.join(timeout=1.0)
+                # a last /clock where playback ended: a clock thread held up by the machine near the end
+                # would otherwise leave sim time short of the last messages
+                self._publish_clock()
 
     def close(self) -> None:
         self.stop()
