@@ -21,6 +21,23 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   ``persistence_s`` without a check restarts the timers;
 * **no encoder value** at an image stamp (dropout, NaN): the joint keeps its
   level and its timers; after ``stale_after_s`` without a comparison it is STALE;
+* **step check** (``step_warn_deg`` / ``step_error_deg``, off unless set): the camera's
+  absolute error on a joint is several degrees and changes slowly with the pose, so a small
+  encoder offset hides under the absolute thresholds; but an offset is a *jump* of the encoder
+  against the camera.  The median signed discrepancy of the last ``step_window_s`` is compared
+  with its median over the ``step_baseline_s`` before; a change above a step threshold for
+  ``step_persistence_s`` raises the level (WARN or ERROR, by the size of the jump) if the
+  encoder itself jumped then (by ``step_encoder_fraction`` of the threshold within one frame, beyond
+  its constant-velocity prediction: a jump of the camera's reading, which happens, is not the
+  encoder's fault) and the jump did not take the encoder most of the way back to the camera (a
+  stuck or offset encoder recovering); then the discrepancy before the jump is kept as the
+  reference: the level clears when the encoder jumps back (a jump the other way of at least
+  ``clear_fraction`` x the first), when the discrepancy is back within
+  ``clear_fraction`` x the step WARN threshold of the reference for ``clear_time_s``, or after ``step_hold_s``
+  (the new discrepancy becomes the reference; the absolute thresholds still watch it).  It looks
+  at the frames with an encoder value and an estimate, whatever the absolute checks' confidence: what it tests is
+  the change of the camera's error, not its size (``step_min_confidence`` can leave out
+  the vaguest frames);
 * **image twins**: poses the camera cannot tell apart (``equivalent``, e.g.
   ``RobotModel.image_twins``: the spherical wrist's flip, joint 4 + 180 deg, joint 5
   negated, joint 6 + 180 deg, which puts the flange and the tool at the same place,
@@ -36,7 +53,7 @@ Levels use diagnostic_msgs' numbering (OK 0, WARN 1, ERROR 2, STALE 3).
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
@@ -56,6 +73,7 @@ class Level(IntEnum):
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
 WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
 HELD = "level held until a check clears it"
+STEP_OFF = 180.0  # a step threshold this large (or larger) is never exceeded: the joint's step check is off
 COVERAGE_WINDOW_S = 10.0
 
 
@@ -71,10 +89,22 @@ class MonitorConfig:
     stale_after_s: float = 2.0
     confidence_tolerance_deg: float = float(np.degrees(DEFAULT_ANGLE_TOLERANCE))  # confidence = P(|error| < this)
     coverage_window_s: float = COVERAGE_WINDOW_S  # FaultMonitor.coverage: share of the frames this long checked
+    # step check (None: off); thresholds on the change of the signed discrepancy (deg), >= STEP_OFF: off
+    step_warn_deg: tuple[float, ...] | None = None
+    step_error_deg: tuple[float, ...] | None = None
+    step_window_s: float = 0.5  # the recent window whose median is compared ...
+    step_baseline_s: float = 1.0  # ... with the median of this long before it
+    step_persistence_s: float = 0.3  # the change exceeds a step threshold this long before the level is raised
+    step_hold_s: float = 10.0  # a step alarm whose discrepancy does not come back clears after this long
+    step_min_frames: int = 4  # frames needed in the recent window (twice that in the baseline)
+    step_min_confidence: float = 0.0  # frames whose joint confidence is below this are left out of the step check
+    step_encoder_fraction: float = 0.5  # the encoder itself must have jumped by this fraction of the step threshold
 
     def __post_init__(self):
         n = len(self.joint_names)
-        for key in ("warn_deg", "error_deg"):
+        if (self.step_warn_deg is None) != (self.step_error_deg is None):
+            raise ValueError("step_warn_deg and step_error_deg go together (both or neither)")
+        for key in ("warn_deg", "error_deg") + (("step_warn_deg", "step_error_deg") if self.step_warn_deg else ()):
             v = getattr(self, key)
             if len(v) != n:
                 raise ValueError(f"{key} needs {n} values (one per joint {list(self.joint_names)}), got {len(v)}")
@@ -83,6 +113,17 @@ class MonitorConfig:
         if any(w >= e for w, e in zip(self.warn_deg, self.error_deg, strict=True)):
             raise ValueError(f"each WARN threshold must be below its ERROR threshold: warn {list(self.warn_deg)}, "
                              f"error {list(self.error_deg)}")
+        if self.step_warn_deg is not None:
+            if any(w > e or (w == e and w < STEP_OFF)
+                   for w, e in zip(self.step_warn_deg, self.step_error_deg, strict=True)):
+                raise ValueError(f"each step WARN threshold must be below its step ERROR threshold: warn "
+                                 f"{list(self.step_warn_deg)}, error {list(self.step_error_deg)}")
+            if not (self.step_window_s > 0 and self.step_baseline_s > 0 and self.step_persistence_s >= 0
+                    and self.step_hold_s > 0 and self.step_min_frames >= 1 and 0.0 <= self.step_min_confidence < 1.0
+                    and 0.0 < self.step_encoder_fraction <= 1.0):
+                raise ValueError("step_window_s, step_baseline_s and step_hold_s must be positive, "
+                                 "step_persistence_s >= 0, step_min_frames >= 1, step_min_confidence in [0, 1), "
+                                 "step_encoder_fraction in (0, 1]")
         if not 0.0 < self.clear_fraction <= 1.0:
             raise ValueError(f"clear_fraction must be in (0, 1], got {self.clear_fraction}")
         if self.persistence_s < 0 or self.clear_time_s < 0 or self.stale_after_s <= 0:
@@ -96,10 +137,12 @@ class MonitorConfig:
 
     def checkable(self, confidence, threshold_deg) -> np.ndarray:
         """Whether an estimate of this confidence (P(|error| < tol)) can check this threshold: P(|error| < threshold)
-        >= min_confidence, for a Gaussian error."""
+        >= min_confidence, for a Gaussian error (never for a threshold of 180 deg: it cannot be exceeded)."""
         c = np.clip(np.nan_to_num(np.asarray(confidence, dtype=float), nan=0.0), 0.0, 1.0)
-        p = erf(np.asarray(threshold_deg, dtype=float) / self.confidence_tolerance_deg * erfinv(c))
-        return np.where(c >= 1.0, True, p >= self.min_confidence)
+        thr = np.asarray(threshold_deg, dtype=float)
+        p = erf(thr / self.confidence_tolerance_deg * erfinv(c))
+        # a threshold of 180 deg or more can never be exceeded (a wrapped difference is at most 180): no check
+        return np.where(thr >= STEP_OFF, False, np.where(c >= 1.0, True, p >= self.min_confidence))
 
 
 @dataclass(frozen=True)
@@ -116,6 +159,9 @@ class JointReport:
     warn: float = np.nan
     error: float = np.nan
     checked: bool = False  # compared in the last update
+    step: float = np.nan  # the step check's change of the discrepancy (NaN: not enough frames or off)
+    step_level: Level = Level.OK  # the step check's own level (part of ``level``)
+    step_event: tuple | None = None  # the last step alarm: (stamp, level, encoder jump rad, discrepancy change rad)
 
 
 @dataclass
@@ -154,15 +200,138 @@ class _Latch:
 
 
 @dataclass
+class _Step:
+    """The step check of one joint (see the module docstring): a jump of the signed discrepancy that is the
+    encoder's own."""
+
+    hist: deque = field(default_factory=deque)  # (stamp, signed discrepancy) of the frames looked at
+    enc: tuple[float, float] | None = None  # (stamp, encoder) of the last frame with one
+    velocities: deque = field(default_factory=lambda: deque(maxlen=3))  # of the encoder's last increments (rad/s)
+    jumps: deque = field(default_factory=deque)  # (stamp, signed encoder jump) of the recent encoder jumps
+    level: Level = Level.OK
+    ref: float = np.nan  # while raised: the discrepancy before the jump
+    raised_t: float | None = None
+    above: dict = field(default_factory=dict)  # Level -> (first stamp of the run above its threshold, baseline then)
+    below_since: float | None = None
+    enc_jump: float = 0.0  # while raised: the encoder's signed jump
+    size: float = np.nan  # while raised: the discrepancy's change that raised it
+    event: tuple | None = None  # the last alarm: (stamp, level, encoder jump, discrepancy change); kept after it clears
+    value: float = np.nan  # the last change (rad)
+    last_jump: float = 0.0  # the last frame's encoder jump (rad)
+
+    def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig) -> None:
+        """An encoder value: its jump is its distance from the constant-velocity prediction (the median velocity
+        of the last three increments, so that one jump does not make the next increment look like one back); a
+        healthy encoder, even while the arm accelerates hard, is within a fraction of a degree of it at 30 Hz."""
+        self.last_jump = 0.0
+        if self.enc is not None and t - self.enc[0] > cfg.step_baseline_s:
+            self.velocities.clear()  # a long gap: no prediction across it
+        if self.enc is not None and t > self.enc[0]:
+            dt, de = t - self.enc[0], float(wrap_angle(e - self.enc[1]))
+            if self.velocities:
+                self.last_jump = de - float(np.median(self.velocities)) * dt
+            if abs(self.last_jump) >= cfg.step_encoder_fraction * warn:
+                self.jumps.append((t, self.last_jump))
+            self.velocities.append(de / dt)
+        self.enc = (t, e)
+        while self.jumps and self.jumps[0][0] < t - cfg.step_window_s - 2 * cfg.step_persistence_s:
+            self.jumps.popleft()
+        if self.level != Level.OK and self.last_jump * self.enc_jump < 0 and \
+                abs(self.last_jump) >= cfg.clear_fraction * abs(self.enc_jump):
+            self.restart()  # the encoder jumped back
+
+    def _encoder_jump(self, since: float, thr: float, cfg: MonitorConfig) -> tuple[float, float]:
+        """(stamp, size) of the largest encoder jump of at least ``step_encoder_fraction`` x ``thr`` since
+        ``since`` ((nan, 0) if none)."""
+        best = (np.nan, 0.0)
+        for tj, jmp in self.jumps:
+            if tj >= since and abs(jmp) >= cfg.step_encoder_fraction * thr and abs(jmp) > abs(best[1]):
+                best = (tj, jmp)
+        return best
+
+    def step(self, t: float, r: float, warn: float, error: float, cfg: MonitorConfig) -> Level:
+        h = self.hist
+        if h and t - h[-1][0] > cfg.step_baseline_s:
+            self.hist.clear()  # a long gap: the baseline is gone
+        h.append((t, r))
+        while h[0][0] <= t - cfg.step_window_s - cfg.step_baseline_s:
+            h.popleft()
+        ts = np.fromiter((x[0] for x in h), float, len(h))
+        rs = np.fromiter((x[1] for x in h), float, len(h))
+        recent = ts > t - cfg.step_window_s
+        self.value = np.nan
+        if recent.sum() < cfg.step_min_frames:
+            return self.level
+        m = float(np.median(rs[recent]))
+        if self.level == Level.OK:
+            if (~recent).sum() < 2 * cfg.step_min_frames:
+                self.above.clear()
+                return self.level
+            b = float(np.median(rs[~recent]))
+            self.value = abs(float(wrap_angle(m - b)))
+            for lvl, thr in ((Level.ERROR, error), (Level.WARN, warn)):
+                if self.value < thr:
+                    self.above.pop(lvl, None)
+                    continue
+                since, b0 = self.above.setdefault(lvl, (t, b))
+                tj, jmp = self._encoder_jump(since - cfg.step_window_s, thr, cfg)
+                change = float(wrap_angle(m - b0))
+                # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading; and
+                # not most of the way back to the camera from where it was just before the jump: that is a faulty
+                # encoder coming back (stuck, drifting, offset)
+                pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]
+                pre = float(np.median(pre)) if pre.size else b0
+                across = abs(float(wrap_angle(m - pre)))  # the change across the encoder's jump
+                if t - since >= cfg.step_persistence_s and jmp * change < 0 and abs(pre) - abs(m) < 0.5 * across:
+                    if max(self.value, across) >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
+                        lvl = Level.ERROR  # the jump is an ERROR's already (its run above started later)
+                    self.level, self.ref, self.raised_t, self.enc_jump = lvl, pre, t, jmp
+                    self.size = max(self.value, across)
+                    self.event = (t, lvl, jmp, self.size)
+                    self.above.clear()
+                    break
+            return self.level
+        # raised: the jump's size decided the level; the camera's own error keeps changing with the pose while the
+        # alarm is held, so the distance from the reference only decides when it clears
+        self.value = abs(float(wrap_angle(m - self.ref)))
+        if self.value < cfg.clear_fraction * warn:
+            self.below_since = t if self.below_since is None else self.below_since
+            if t - self.below_since >= cfg.clear_time_s:
+                self.restart()  # back at the reference
+        else:
+            self.below_since = None
+            if t - self.raised_t >= cfg.step_hold_s:
+                self.restart()  # held long enough: the present discrepancy is the new reference
+        return self.level
+
+    def restart(self) -> None:
+        self.hist.clear()
+        self.level, self.ref, self.raised_t, self.below_since, self.enc_jump = Level.OK, np.nan, None, None, 0.0
+        self.above.clear()
+
+
+@dataclass
 class _Joint:
     warn: _Latch = field(default_factory=_Latch)
     error: _Latch = field(default_factory=_Latch)
+    step: _Step = field(default_factory=_Step)
     last_checked: float | None = None
     report: JointReport | None = None
 
     @property
     def latched(self) -> Level:
         return Level.ERROR if self.error.active else Level.WARN if self.warn.active else Level.OK
+
+    def judge_step(self, t: float, r: float, e: float, confidence: float, has_encoder: bool, step_warn: float,
+                   step_error: float, cfg: MonitorConfig) -> Level:
+        """The step check of one frame (signed discrepancy ``r``, NaN without an estimate; encoder ``e``); its
+        level."""
+        if cfg.step_warn_deg is None or not has_encoder or step_warn >= np.radians(STEP_OFF):
+            return self.step.level
+        self.step.encoder(t, e, step_warn, cfg)
+        if not (np.isfinite(r) and confidence >= cfg.step_min_confidence):
+            return self.step.level
+        return self.step.step(t, r, step_warn, step_error, cfg)
 
     def judge(self, t: float, d: float, check_warn: bool, check_error: bool, has_encoder: bool, start: float,
               warn: float, error: float, cfg: MonitorConfig) -> tuple[Level, str]:
@@ -191,6 +360,9 @@ class FaultMonitor:
         self.equivalent = equivalent
         self.warn = np.radians(np.asarray(config.warn_deg, dtype=float))
         self.error = np.radians(np.asarray(config.error_deg, dtype=float))
+        off = (STEP_OFF,) * len(config.joint_names)
+        self.step_warn = np.radians(np.asarray(config.step_warn_deg or off, dtype=float))
+        self.step_error = np.radians(np.asarray(config.step_error_deg or off, dtype=float))
         self.reset()
 
     def reset(self) -> None:
@@ -222,6 +394,7 @@ class FaultMonitor:
         conf = np.asarray(confidence, dtype=float).reshape(n)
         enc = np.full(n, np.nan) if encoder is None else np.asarray(encoder, dtype=float).reshape(n)
         est, d = nearest_twin(est, enc, self.equivalent)
+        signed = wrap_angle(est - enc)
         warn_ok = cfg.checkable(conf, cfg.warn_deg)
         error_ok = cfg.checkable(conf, cfg.error_deg)
         out = []
@@ -232,6 +405,9 @@ class FaultMonitor:
             check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
             lvl, why = st.judge(t, d[j], check_warn, check_error, bool(np.isfinite(enc[j])), self._start,
                                 self.warn[j], self.error[j], cfg)
+            step_lvl = st.judge_step(t, signed[j], enc[j], conf[j], bool(np.isfinite(enc[j])), self.step_warn[j],
+                                     self.step_error[j], cfg)
+            common.update(step=st.step.value, step_level=step_lvl, step_event=st.step.event)
             if why == "unchecked":
                 msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, **common)
@@ -246,6 +422,8 @@ class FaultMonitor:
                 msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, **common)
                 checked_warn[j], checked_error[j] = check_warn, True
+            if step_lvl > rep.level and rep.level != Level.STALE:  # the step check decides the level
+                rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + rep.message)
             st.report = rep
             out.append(rep)
         self._checks.append((t, checked_warn, checked_error))
@@ -304,10 +482,27 @@ def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.
     return best, best_d
 
 
+def _step_message(level: Level, step: _Step) -> str:
+    what = "possible encoder fault" if level == Level.ERROR else "WARN"
+    return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg and the camera did not follow: the discrepancy "
+            f"changed {np.degrees(step.size):.1f} deg (step check, {what}; "
+            f"{np.degrees(step.value):.1f} deg from before the jump now)")
+
+
 def _message(level: Level) -> str:
     return {Level.OK: "encoder agrees with the camera",
             Level.WARN: "encoder disagrees with the camera (WARN threshold exceeded)",
             Level.ERROR: "encoder disagrees with the camera (ERROR threshold exceeded): possible encoder fault"}[level]
+
+
+def step_fields(p: dict) -> dict:
+    """The step check's :class:`MonitorConfig` fields from the node's parameters (``step_*``)."""
+    return dict(step_warn_deg=tuple(float(x) for x in p["step_warn_threshold_deg"]),
+                step_error_deg=tuple(float(x) for x in p["step_error_threshold_deg"]),
+                step_window_s=float(p["step_window_s"]), step_baseline_s=float(p["step_baseline_s"]),
+                step_persistence_s=float(p["step_persistence_s"]), step_hold_s=float(p["step_hold_s"]),
+                step_encoder_fraction=float(p["step_encoder_fraction"]),
+                step_min_confidence=float(p["step_min_confidence"]))
 
 
 class RateMeter:

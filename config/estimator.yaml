@@ -21,24 +21,35 @@ armpose_estimator:
     sync_wait_s: 0.02                   # wait this long for an encoder sample newer than the image stamp
     encoder_history_s: 2.0
 
-    # Fault thresholds per joint (a1..a6), on |wrap(estimate - encoder)| in degrees: the shipped
-    # model's evaluation (reports/evaluation.md, "Fault-monitor thresholds"): WARN = the smallest whole
-    # degree that at most 5 % of the healthy frames able to check it exceed, ERROR = the smallest above
-    # it that at most 1 % exceed. The wrist's ERROR thresholds are that wide because the model reads the
-    # wrist poorly (joints 4-6 at 23-39 deg MAE): a check there catches only gross faults.
-    # (The evaluation run after this session's image-twin fixes suggests WARN [6, 4, 7, 20, 12, 27],
-    # ERROR [16, 8, 37, 169, 68, 100]; replayed offline on the long run's estimates they give 21 false
-    # alarms, 9 at ERROR, against 22 and 7 for these, so these stay.)
-    # A quiet set tuned on healthy bags by false alarms over time (reports/monitor_tuning.md,
-    # config/monitor_quiet.yaml): few false alarms, and almost no fault found with this model.
-    warn_threshold_deg: [6.0, 4.0, 7.0, 18.0, 12.0, 29.0]
-    error_threshold_deg: [18.0, 8.0, 48.0, 157.0, 141.0, 148.0]
+    # Fault thresholds per joint (a1..a6), on |wrap(estimate - encoder)| in degrees: the quiet set tuned
+    # on healthy bags by false alarms over time (reports/monitor_tuning.md: the smallest thresholds with at
+    # most 0.1 false alarms a minute per joint; 179 / 180: never raised). The model's absolute error is
+    # several degrees on joints 1-3 and tens on the wrist, so these catch only gross faults (a stuck
+    # encoder while the arm moves, a large drift); small offsets are the step check's (below).
+    warn_threshold_deg: [19.0, 30.0, 160.0, 179.0, 130.0, 100.0]
+    error_threshold_deg: [28.0, 40.0, 180.0, 180.0, 180.0, 175.0]
     persistence_s: 0.5                  # exceeded this long (image-stamp time) before a level is raised
     clear_fraction: 0.7                 # hysteresis: clears below 0.7 x threshold ...
     clear_time_s: 1.0                   # ... held this long
     # A threshold is checked only while P(|estimate error| < threshold) >= min_confidence (from the
     # calibrated confidence); a joint with neither checkable: "cannot be checked now (low confidence)".
     min_confidence: 0.99
+
+    # Step check: an encoder offset is a jump of the encoder against the camera. WARN / ERROR when the
+    # encoder itself jumps (step_encoder_fraction of the threshold within one frame, beyond its constant-
+    # velocity prediction) and the median signed discrepancy of the last step_window_s moves by the
+    # threshold from its median over the step_baseline_s before, for step_persistence_s. It clears when
+    # the encoder jumps back, or after step_hold_s (the event stays in "last step alarm"). 180: off
+    # (ERROR: WARN only). Chosen on 12 bags of another seed (benchmarks/results/fault_detection.md):
+    # the wrist's step check warns only, its camera reading is too loose to call an ERROR on.
+    step_warn_threshold_deg: [3.0, 3.0, 3.0, 5.0, 5.0, 180.0]
+    step_error_threshold_deg: [8.0, 8.0, 8.0, 180.0, 180.0, 180.0]
+    step_window_s: 0.5
+    step_baseline_s: 2.0
+    step_persistence_s: 0.3
+    step_hold_s: 1.5
+    step_encoder_fraction: 0.5
+    step_min_confidence: 0.0
 
     # Diagnostics.
     diagnostics_period_s: 1.0           # and at once on every level change

@@ -9,9 +9,11 @@ ARMPOSE_BAG_TEST_ESTIMATOR=oracle runs the same tests with the ground-truth test
 (training.bagrun.OracleEstimator) instead: it checks the harness, not the model.
 """
 import os
+import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from armpose_ros.score import LOW_CONFIDENCE, read_diagnostics
@@ -84,8 +86,10 @@ def test_offset_on_joint_2_gives_error_on_joint_2_alone_within_1s(ros_env, tmp_p
     others = [(float(ds.t[k]), j + 1) for k in range(len(ds.t)) for j in (0, 2, 3, 4, 5) if ds.level[k, j] == ERROR]
     assert not others, f"ERROR on other joints: {others}"
     k = next(k for k in range(len(ds.t)) if ds.level[k, 1] == ERROR)
-    assert "possible encoder fault" in ds.message[k][1]
-    assert ds.discrepancy[k, 1] >= ds.error_deg[1]
+    msg = ds.message[k][1]
+    assert "possible encoder fault" in msg
+    jumped = re.search(r"encoder jumped ([-+]\d+\.\d) deg", msg)  # the step check: the encoder's own jump
+    assert ds.discrepancy[k, 1] >= ds.error_deg[1] or (jumped and 8.0 <= float(jumped.group(1)) <= 12.0), msg
 
 
 def test_stuck_joint_1_encoder_while_moving_gives_error(ros_env, tmp_path, estimator):
@@ -115,8 +119,11 @@ def test_occluded_wrist_gives_low_confidence_on_joints_5_and_6_and_no_error(ros_
     assert o["joints"] == [5, 6]
     assert max(o["visibility"]["during"]) < 0.2, o["visibility"]  # the occluder really hides the wrist
     during = [k for k in range(len(ds.t)) if o["start"] <= ds.t[k] < o["end"]]
-    low = [k for k in during if all(LOW_CONFIDENCE in ds.message[k][j] for j in (4, 5))]
-    assert low, [ds.message[k][4:] for k in during]
-    assert len(low) >= 0.5 * len(during), f"low confidence in {len(low)} of {len(during)} statuses"
+    assert during
+    for j in (4, 5):  # the reported confidence of joints 5 and 6 is low while the wrist is hidden
+        conf = ds.confidence[during, j]
+        assert np.median(conf) < 0.1, (j + 1, np.round(conf, 3))
+    low = [k for k in during if any(LOW_CONFIDENCE in ds.message[k][j] for j in (4, 5))]
+    assert len(low) >= 0.5 * len(during), f"low confidence said in {len(low)} of {len(during)} statuses"
     errors = [(float(ds.t[k]), j + 1) for k in range(len(ds.t)) for j in range(6) if ds.level[k, j] == ERROR]
     assert not errors, errors

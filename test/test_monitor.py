@@ -422,3 +422,109 @@ def test_the_twin_is_found_with_the_wrist_read_badly_and_near_a_limit():
     chosen, d = nearest_twin(est, enc, robot.image_twins)
     assert np.degrees(d[:3]).max() < 10.0, np.degrees(d)
     assert robot.shoulder_twin(np.radians([-20.0, 30.0, 0.0, 0.0, 0.0, 0.0])) is None  # joint 2 -210: no twin
+
+
+# --- the step check: an encoder jumping against the camera, below the absolute thresholds
+STEP = dict(warn_deg=(10.0,) * 6, error_deg=(20.0,) * 6, step_warn_deg=(3.0,) * 6, step_error_deg=(8.0,) * 6,
+            step_window_s=0.5, step_baseline_s=1.0, step_persistence_s=0.3, step_hold_s=5.0)
+
+
+def step_monitor(**kw):
+    cfg = dict(STEP, persistence_s=0.5, clear_fraction=0.7, clear_time_s=1.0, min_confidence=0.99, stale_after_s=2.0)
+    cfg.update(kw)
+    w, e = cfg.pop("warn_deg"), cfg.pop("error_deg")
+    return FaultMonitor(MonitorConfig(J, w, e, **cfg))
+
+
+def biased(t):
+    """The camera's estimate: the motion plus a slowly changing error of up to 4 deg and 0.5 deg frame noise (the
+    same noise at the same time)."""
+    rng = np.random.default_rng(int(round(t * 1000)))
+    return motion(t) + np.radians(4.0 * np.sin(0.3 * t + np.arange(6)) + rng.normal(0, 0.5, 6))
+
+
+def test_step_check_catches_a_small_offset_that_the_absolute_thresholds_cannot():
+    def enc(t):
+        q = motion(t)
+        if 4.0 <= t < 7.0:
+            q[0] += np.radians(5.0)
+        return q
+
+    ts, lv = run(step_monitor(), 11.0, enc, estimate=biased)
+    t_warn = first(ts, lv[:, 0] >= Level.WARN)
+    assert t_warn is not None and 4.0 + 0.3 <= t_warn <= 4.0 + 0.8  # persistence plus half the recent window
+    assert (lv[:, 0] <= Level.WARN).all()  # 5 deg is below the step ERROR threshold
+    t_ok = first(ts, (ts > 7.0) & (lv[:, 0] == Level.OK))
+    assert t_ok is not None and t_ok <= 7.0 + 1.0  # the encoder jumped back: cleared
+    assert (lv[ts > t_ok, 0] == Level.OK).all()
+    assert (np.delete(lv, 0, axis=1) == Level.OK).all()
+    # the same offset without the step check: never seen
+    ts, lv = run(step_monitor(step_warn_deg=None, step_error_deg=None), 11.0, enc, estimate=biased)
+    assert (lv == Level.OK).all()
+
+
+def test_a_large_jump_is_a_step_error_and_the_report_says_why():
+    mon = step_monitor()
+
+    def enc(t):
+        q = motion(t)
+        if t >= 4.0:
+            q[1] -= np.radians(12.0)  # below the absolute WARN of 10 deg? no: 12 exceeds it, but it takes 0.5 s
+        return q
+
+    ts, lv = run(mon, 4.7, enc, estimate=biased)
+    assert lv[-1, 1] == Level.ERROR and (np.delete(lv, 1, axis=1) == Level.OK).all()
+    rep = mon.reports()[1]
+    assert rep.step_level == Level.ERROR and "encoder jumped -12.0 deg" in rep.message, rep.message
+    assert 8.0 < np.degrees(rep.step) < 16.0
+
+
+def test_a_step_alarm_that_does_not_come_back_clears_after_the_hold_time():
+    mon = step_monitor(warn_deg=(20.0,) * 6, error_deg=(30.0,) * 6)
+
+    def enc(t):
+        q = motion(t)
+        if t >= 3.0:
+            q[2] += np.radians(6.0)  # stays
+        return q
+
+    ts, lv = run(mon, 14.0, enc, estimate=biased)
+    t_warn = first(ts, lv[:, 2] >= Level.WARN)
+    assert t_warn is not None and t_warn < 4.0
+    t_ok = first(ts, (ts > t_warn) & (lv[:, 2] == Level.OK))
+    assert t_ok is not None and abs(t_ok - (t_warn + 5.0)) < 2 * DT  # step_hold_s
+    assert (lv[ts > t_ok, 2] == Level.OK).all()  # the new discrepancy is the reference: not raised again
+
+
+def test_step_glitches_shorter_than_the_window_do_not_alarm_and_off_joints_never_do():
+    def est(t):
+        q = biased(t)
+        if (t % 2.0) < 0.2:  # 25 deg estimation glitches of 0.2 s every 2 s on a3
+            q[2] += np.radians(25.0)
+        return q
+
+    ts, lv = run(step_monitor(warn_deg=(30.0,) * 6, error_deg=(40.0,) * 6), 10.0, motion, estimate=est)
+    assert (lv == Level.OK).all()
+
+    def enc(t):
+        q = motion(t)
+        q[4] += np.radians(12.0) * (t >= 3.0)
+        return q
+
+    off = (3.0, 3.0, 3.0, 3.0, 180.0, 3.0)
+    cfg = dict(warn_deg=(20.0,) * 6, error_deg=(30.0,) * 6, step_error_deg=(8.0, 8.0, 8.0, 8.0, 180.0, 8.0))
+    ts, lv = run(step_monitor(step_warn_deg=off, **cfg), 6.0, enc, estimate=biased)
+    assert (lv[:, 4] == Level.OK).all()  # 180: this joint's step check is off (and 12 + 4 deg is below its WARN)
+    ts, lv = run(step_monitor(step_warn_deg=(3.0,) * 6, **dict(cfg, step_error_deg=(8.0,) * 6)), 6.0, enc,
+                 estimate=biased)
+    assert (lv[:, 4] == Level.ERROR).any()  # on: the same jump is seen
+
+
+def test_step_config_is_validated():
+    with pytest.raises(ValueError, match="go together"):
+        MonitorConfig(J, WARN, ERROR, step_warn_deg=WARN)
+    with pytest.raises(ValueError, match="step WARN threshold must be below"):
+        MonitorConfig(J, WARN, ERROR, step_warn_deg=ERROR, step_error_deg=WARN)
+    with pytest.raises(ValueError, match="step_window_s"):
+        MonitorConfig(J, WARN, ERROR, step_warn_deg=WARN, step_error_deg=ERROR, step_hold_s=0.0)
+    MonitorConfig(J, WARN, ERROR, step_warn_deg=(180.0,) * 6, step_error_deg=(180.0,) * 6)  # all off: valid

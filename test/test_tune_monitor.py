@@ -24,18 +24,25 @@ def synthetic(seed=0, n=900):
     r.stale = np.zeros(n, bool)
     r.stale[(t > 27) & (t < 28)] = True
     r.est = q
-    r.disc = np.abs((q - enc + np.pi) % (2 * np.pi) - np.pi)
+    r.signed = (q - enc + np.pi) % (2 * np.pi) - np.pi
+    r.disc = np.abs(r.signed)
     return r
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_the_joint_by_joint_replay_gives_the_monitors_levels(seed):
+@pytest.mark.parametrize("seed,step", [(0, False), (1, False), (0, True)])
+def test_the_joint_by_joint_replay_gives_the_monitors_levels(seed, step):
     r = synthetic(seed)
-    cfg = MonitorConfig(J, (4.0, 4.0, 5.0, 8.0, 8.0, 12.0), (10.0, 8.0, 12.0, 20.0, 20.0, 30.0), min_confidence=0.9)
+    kw = dict(step_warn_deg=(3.0,) * 6, step_error_deg=(8.0,) * 6, step_min_confidence=0.3) if step else {}
+    warn = (40.0, 40.0, 40.0, 40.0, 40.0, 40.0) if step else (4.0, 4.0, 5.0, 8.0, 8.0, 12.0)
+    error = (50.0,) * 6 if step else (10.0, 8.0, 12.0, 20.0, 20.0, 30.0)
+    cfg = MonitorConfig(J, warn, error, min_confidence=0.9, **kw)
     check_against_monitor(r, cfg, None)  # raises on any difference
     lv = r.levels(cfg)
     assert (lv == Level.ERROR).any() and (lv == Level.STALE).any()  # the comparison covered alarms and staleness
-    r.disc[:, 1] = 0.0  # a replay that lost the a2 offset would be caught
+    if step:  # the a2 offset (a 12 deg encoder jump) is the step check's: the absolute thresholds are far above it
+        assert (lv[:, 1] == Level.ERROR).any()
+        r.signed[:, 1] = 0.0  # a replay that lost the a2 offset would be caught
+    r.disc[:, 1] = 0.0
     with pytest.raises(AssertionError, match="differs from the FaultMonitor"):
         check_against_monitor(r, cfg, None)
 

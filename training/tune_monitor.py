@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from armpose_ros.monitor import FaultMonitor, Level, MonitorConfig, _Joint, nearest_twin
+from armpose_ros.kinematics import wrap_angle
+from armpose_ros.monitor import STEP_OFF, FaultMonitor, Level, MonitorConfig, _Joint, nearest_twin, step_fields
 from armpose_ros.score import DiagSeries, load_ground_truth, read_joint_states, score_series
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -132,6 +133,7 @@ class Recording:
         self.disc = np.empty_like(self.q)
         for k in range(n):
             self.est[k], self.disc[k] = nearest_twin(self.q[k], self.encoder[k], equivalent)
+        self.signed = wrap_angle(self.est - self.encoder)  # what the step check looks at
 
     def levels(self, cfg: MonitorConfig) -> np.ndarray:
         """(n, dof) levels the monitor reports, joint by joint (the FaultMonitor's own rules, ``_Joint.judge``; the
@@ -140,15 +142,20 @@ class Recording:
         warn_ok = cfg.checkable(self.conf, np.asarray(cfg.warn_deg)[None])
         error_ok = cfg.checkable(self.conf, np.asarray(cfg.error_deg)[None])
         warn, error = np.radians(cfg.warn_deg), np.radians(cfg.error_deg)
+        off = (STEP_OFF,) * dof
+        s_warn, s_error = np.radians(cfg.step_warn_deg or off), np.radians(cfg.step_error_deg or off)
         out = np.zeros((n, dof), int)
         start = float(self.stamp[0])
         for j in range(dof):
             st = _Joint()
             for k in range(n):
                 t = float(self.stamp[k])
-                lvl, _why = st.judge(t, self.disc[k, j], warn_ok[k, j], error_ok[k, j],
-                                     bool(np.isfinite(self.encoder[k, j])), start, warn[j], error[j], cfg)
-                out[k, j] = int(lvl)
+                has_enc = bool(np.isfinite(self.encoder[k, j]))
+                lvl, _why = st.judge(t, self.disc[k, j], warn_ok[k, j], error_ok[k, j], has_enc, start, warn[j],
+                                     error[j], cfg)
+                step = st.judge_step(t, self.signed[k, j], self.encoder[k, j], self.conf[k, j], has_enc, s_warn[j],
+                                     s_error[j], cfg)
+                out[k, j] = int(step if step > lvl and lvl != Level.STALE else lvl)
         out[self.stale] = int(Level.STALE)
         return out
 
@@ -229,7 +236,8 @@ def base_config(params: dict) -> MonitorConfig:
     return MonitorConfig(names, tuple(params["warn_threshold_deg"]), tuple(params["error_threshold_deg"]),
                          persistence_s=float(params["persistence_s"]), clear_fraction=float(params["clear_fraction"]),
                          clear_time_s=float(params["clear_time_s"]), min_confidence=float(params["min_confidence"]),
-                         stale_after_s=max(float(params["encoder_timeout_s"]), float(params["persistence_s"])))
+                         stale_after_s=max(float(params["encoder_timeout_s"]), float(params["persistence_s"])),
+                         **step_fields(params))
 
 
 def node_params() -> dict:

@@ -34,7 +34,7 @@ from ..dds import use_package_dds_profile
 from ..estimator import Estimator, ModelError
 from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
-from ..monitor import COVERAGE_WINDOW_S, FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window
+from ..monitor import COVERAGE_WINDOW_S, FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window, step_fields
 from ..paths import SOURCE_ROOT, data_file, share_dir
 from ..sync import EncoderBuffer
 
@@ -62,9 +62,25 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "sync_wait_s": (0.02, "when no encoder sample newer than an image stamp has arrived yet, wait this long (s) "
                           "for one before using the newest sample"),
     "encoder_history_s": (2.0, "seconds of joint states kept for pairing with image stamps"),
-    "warn_threshold_deg": ([6.0, 4.0, 7.0, 18.0, 12.0, 29.0], "per-joint WARN threshold of |estimate - encoder| (deg)"),
-    "error_threshold_deg": ([18.0, 8.0, 48.0, 157.0, 141.0, 148.0],
+    "warn_threshold_deg": ([19.0, 30.0, 160.0, 179.0, 130.0, 100.0],
+                           "per-joint WARN threshold of |estimate - encoder| (deg)"),
+    "error_threshold_deg": ([28.0, 40.0, 180.0, 180.0, 180.0, 175.0],
                             "per-joint ERROR threshold of |estimate - encoder| (deg)"),
+    "step_warn_threshold_deg": ([3.0, 3.0, 3.0, 5.0, 5.0, 180.0],
+                                "step check, per joint: WARN when the encoder jumps and the signed discrepancy changes "
+                                "by this much (deg; 180: off)"),
+    "step_error_threshold_deg": ([8.0, 8.0, 8.0, 180.0, 180.0, 180.0],
+                                 "step check, per joint: ERROR when the discrepancy changes by this much (deg; 180: "
+                                 "WARN only)"),
+    "step_window_s": (0.5, "step check: the median discrepancy of this recent window (s) ..."),
+    "step_baseline_s": (2.0, "... is compared with its median over this long (s) before it"),
+    "step_persistence_s": (0.3, "step check: the change must exceed its threshold this long (s)"),
+    "step_hold_s": (1.5, "step check: an alarm whose encoder does not jump back clears after this long (s); the "
+                         "event stays in the joint status's 'last step alarm'"),
+    "step_encoder_fraction": (0.5, "step check: the encoder itself must jump by this fraction of the threshold within "
+                                   "one frame (beyond its constant-velocity prediction); a jump of the camera's "
+                                   "reading alone is not an encoder fault"),
+    "step_min_confidence": (0.0, "step check: frames whose joint confidence is below this are left out"),
     "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),
     "clear_fraction": (0.7, "hysteresis: a level clears when the discrepancy is below this fraction of its "
                             "threshold ..."),
@@ -105,6 +121,14 @@ def default_file(*parts: str) -> tuple[str, str]:
 
 def stamp_to_sec(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+def step_event_text(ev) -> str:
+    if ev is None:
+        return "none"
+    t, level, jump, size = ev
+    return (f"{level.name} at image stamp {t:.3f} s: encoder jumped {math.degrees(jump):+.1f} deg, discrepancy changed "
+            f"{math.degrees(size):.1f} deg")
 
 
 def confidence_tolerance_deg(estimator) -> float:
@@ -249,7 +273,7 @@ class EstimatorNode(Node):
                                 tuple(p["error_threshold_deg"]), float(p["persistence_s"]),
                                 float(p["clear_fraction"]), float(p["clear_time_s"]), float(p["min_confidence"]),
                                 stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])),
-                                confidence_tolerance_deg=confidence_tolerance_deg(estimator))
+                                confidence_tolerance_deg=confidence_tolerance_deg(estimator), **step_fields(p))
             robot = getattr(estimator, "robot", None)
             # poses a single image is read as either way (the wrist's flip, the shoulder's near-twin): compare the
             # encoder with the nearest one
@@ -524,6 +548,10 @@ class EstimatorNode(Node):
                       ("error threshold (deg)", _deg(r.error)), ("confidence", _num(r.confidence, 3)),
                       ("min confidence", _num(self.monitor.config.min_confidence if self.monitor else math.nan, 3)),
                       ("checked", "true" if r.checked else "false"),
+                      ("discrepancy change (deg)", _deg(r.step)),
+                      ("step warn threshold (deg)", _deg(self.monitor.step_warn[j] if self.monitor else math.nan)),
+                      ("step error threshold (deg)", _deg(self.monitor.step_error[j] if self.monitor else math.nan)),
+                      ("last step alarm", step_event_text(r.step_event)),
                       (f"checked at WARN, last {window} s (%)", _num(100 * cov_w[j], 1)),
                       (f"checked at ERROR, last {window} s (%)", _num(100 * cov_e[j], 1)),
                       ("image stamp (s)", _num(self._last_image_stamp, 6))]
