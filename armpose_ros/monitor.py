@@ -29,8 +29,8 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   ``step_persistence_s`` raises the level (WARN or ERROR, by the size of the jump) if the
   encoder itself jumped then (by ``step_encoder_fraction`` of the threshold within one frame, beyond
   its constant-velocity prediction: a jump of the camera's reading, which happens, is not the
-  encoder's fault) and the jump did not take the encoder most of the way back to the camera (a
-  stuck or offset encoder recovering); then the discrepancy before the jump is kept as the
+  encoder's fault; a stuck or drifting encoder that jumps back to the truth is flagged too: it
+  jumped); then the discrepancy just before the encoder's jump is kept as the
   reference: the level clears when the encoder jumps back (a jump the other way of at least
   ``clear_fraction`` x the first), when the discrepancy is back within
   ``clear_fraction`` x the step WARN threshold of the reference for ``clear_time_s``, or after ``step_hold_s``
@@ -276,13 +276,11 @@ class _Step:
                 since, b0 = self.above.setdefault(lvl, (t, b))
                 tj, jmp = self._encoder_jump(since - cfg.step_window_s, thr, cfg)
                 change = float(wrap_angle(m - b0))
-                # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading; and
-                # not most of the way back to the camera from where it was just before the jump: that is a faulty
-                # encoder coming back (stuck, drifting, offset)
-                pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]
+                # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading
+                pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
                 pre = float(np.median(pre)) if pre.size else b0
                 across = abs(float(wrap_angle(m - pre)))  # the change across the encoder's jump
-                if t - since >= cfg.step_persistence_s and jmp * change < 0 and abs(pre) - abs(m) < 0.5 * across:
+                if t - since >= cfg.step_persistence_s and jmp * change < 0:
                     if max(self.value, across) >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
                         lvl = Level.ERROR  # the jump is an ERROR's already (its run above started later)
                     self.level, self.ref, self.raised_t, self.enc_jump = lvl, pre, t, jmp
