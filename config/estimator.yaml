@@ -40,8 +40,9 @@ armpose_estimator:
     # velocity prediction) and the median signed discrepancy of the last step_window_s moves by the
     # threshold from its median over the step_baseline_s before, for step_persistence_s. It clears when
     # the encoder jumps back, or after step_hold_s (the event stays in "last step alarm"). 180: off
-    # (ERROR: WARN only). Chosen on 12 bags of another seed (benchmarks/results/fault_detection.md):
-    # the wrist's step check warns only, its camera reading is too loose to call an ERROR on.
+    # (ERROR: WARN only). Chosen on 12 bags of another seed (reports/runs/2026-12-13_step/README.md;
+    # the held-out result: benchmarks/results/fault_detection.md). The wrist's step check warns only:
+    # its camera reading is too loose to call an ERROR on.
     step_warn_threshold_deg: [3.0, 3.0, 3.0, 5.0, 5.0, 180.0]
     step_error_threshold_deg: [8.0, 8.0, 8.0, 180.0, 180.0, 180.0]
     step_window_s: 0.5
