@@ -214,7 +214,6 @@ class _Step:
     above: dict = field(default_factory=dict)  # Level -> (first stamp of the run above its threshold, baseline then)
     below_since: float | None = None
     enc_jump: float = 0.0  # while raised: the encoder's signed jump
-    size: float = np.nan  # while raised: the discrepancy's change that raised it
     event: tuple | None = None  # the last alarm: (stamp, level, encoder jump, discrepancy change); kept after it clears
     value: float = np.nan  # the last change (rad)
     last_jump: float = 0.0  # the last frame's encoder jump (rad)
@@ -274,18 +273,18 @@ class _Step:
                     self.above.pop(lvl, None)
                     continue
                 since, b0 = self.above.setdefault(lvl, (t, b))
+                if t - since < cfg.step_persistence_s:
+                    continue
                 tj, jmp = self._encoder_jump(since - cfg.step_window_s, thr, cfg)
-                change = float(wrap_angle(m - b0))
                 # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading
-                pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
-                pre = float(np.median(pre)) if pre.size else b0
-                across = abs(float(wrap_angle(m - pre)))  # the change across the encoder's jump
-                if t - since >= cfg.step_persistence_s and jmp * change < 0:
-                    if max(self.value, across) >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
+                if jmp * float(wrap_angle(m - b0)) < 0:
+                    pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
+                    pre = float(np.median(pre)) if pre.size else b0
+                    size = max(self.value, abs(float(wrap_angle(m - pre))))  # also across the encoder's jump
+                    if size >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
                         lvl = Level.ERROR  # the jump is an ERROR's already (its run above started later)
                     self.level, self.ref, self.raised_t, self.enc_jump = lvl, pre, t, jmp
-                    self.size = max(self.value, across)
-                    self.event = (t, lvl, jmp, self.size)
+                    self.event = (t, lvl, jmp, size)
                     self.above.clear()
                     break
             return self.level
@@ -420,7 +419,7 @@ class FaultMonitor:
                 msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, **common)
                 checked_warn[j], checked_error[j] = check_warn, True
-            if step_lvl > rep.level and rep.level != Level.STALE:  # the step check decides the level
+            if combined(rep.level, step_lvl) != rep.level:  # the step check decides the level
                 rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + rep.message)
             st.report = rep
             out.append(rep)
@@ -480,10 +479,15 @@ def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.
     return best, best_d
 
 
+def combined(level: Level, step_level: Level) -> Level:
+    """A joint's level from its absolute checks' and its step check's: the worse, but STALE stays STALE."""
+    return level if level == Level.STALE else max(level, step_level)
+
+
 def _step_message(level: Level, step: _Step) -> str:
     what = "possible encoder fault" if level == Level.ERROR else "WARN"
     return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg and the camera did not follow: the discrepancy "
-            f"changed {np.degrees(step.size):.1f} deg (step check, {what}; "
+            f"changed {np.degrees(step.event[3]):.1f} deg (step check, {what}; "
             f"{np.degrees(step.value):.1f} deg from before the jump now)")
 
 

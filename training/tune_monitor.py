@@ -34,7 +34,16 @@ from pathlib import Path
 import numpy as np
 
 from armpose_ros.kinematics import wrap_angle
-from armpose_ros.monitor import STEP_OFF, FaultMonitor, Level, MonitorConfig, _Joint, nearest_twin, step_fields
+from armpose_ros.monitor import (
+    STEP_OFF,
+    FaultMonitor,
+    Level,
+    MonitorConfig,
+    _Joint,
+    combined,
+    nearest_twin,
+    step_fields,
+)
 from armpose_ros.score import DiagSeries, load_ground_truth, read_joint_states, score_series
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -155,7 +164,7 @@ class Recording:
                                      error[j], cfg)
                 step = st.judge_step(t, self.signed[k, j], self.encoder[k, j], self.conf[k, j], has_enc, s_warn[j],
                                      s_error[j], cfg)
-                out[k, j] = int(step if step > lvl and lvl != Level.STALE else lvl)
+                out[k, j] = int(combined(lvl, step))
         out[self.stale] = int(Level.STALE)
         return out
 
