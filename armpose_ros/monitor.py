@@ -27,9 +27,10 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   against the camera.  The median signed discrepancy of the last ``step_window_s`` is compared
   with its median over the ``step_baseline_s`` before; a change above a step threshold for
   ``step_persistence_s`` raises the level (WARN or ERROR, by the size of the jump) if the
-  encoder itself jumped then (by ``step_encoder_fraction`` of the threshold within one frame, beyond
-  its constant-velocity prediction: a jump of the camera's reading, which happens, is not the
-  encoder's fault; a stuck or drifting encoder that jumps back to the truth is flagged too: it
+  encoder itself jumped then (by ``step_encoder_fraction`` of the threshold since the last frame, beyond
+  its constant-velocity prediction, measured on the encoder's full-rate stream when the caller passes
+  it, as the node does: a jump of the camera's reading, which happens, is not the encoder's fault;
+  a stuck or drifting encoder that jumps back to the truth is flagged too: it
   jumped); then the discrepancy just before the encoder's jump is kept as the
   reference: the level clears when the encoder jumps back (a jump the other way of at least
   ``clear_fraction`` x the first), when the discrepancy is back within
@@ -218,20 +219,25 @@ class _Step:
     value: float = np.nan  # the last change (rad)
     last_jump: float = 0.0  # the last frame's encoder jump (rad)
 
-    def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig) -> None:
-        """An encoder value: its jump is its distance from the constant-velocity prediction (the median velocity
-        of the last three increments, so that one jump does not make the next increment look like one back); a
-        healthy encoder, even while the arm accelerates hard, is within a fraction of a degree of it at 30 Hz."""
+    def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig, jump: float | None = None) -> None:
+        """An encoder value at a frame and the encoder's jump since the last frame: ``jump`` when the caller
+        measured it on the encoder's full-rate stream (``sync.encoder_jumps``), else the frame value's distance from
+        the constant-velocity prediction (the median velocity of the last three increments, so that one jump does
+        not make the next increment look like one back).  At an even 30 Hz a healthy encoder stays within a
+        fraction of a degree of that prediction; at an uneven frame rate (frames dropped while busy) an arm that
+        accelerates hard strays by a degree or two, hence the full-rate stream in the node."""
         self.last_jump = 0.0
+        if jump is not None:
+            self.last_jump = float(jump) if np.isfinite(jump) else 0.0
         if self.enc is not None and t - self.enc[0] > cfg.step_baseline_s:
             self.velocities.clear()  # a long gap: no prediction across it
         if self.enc is not None and t > self.enc[0]:
             dt, de = t - self.enc[0], float(wrap_angle(e - self.enc[1]))
-            if self.velocities:
+            if self.velocities and jump is None:
                 self.last_jump = de - float(np.median(self.velocities)) * dt
-            if abs(self.last_jump) >= cfg.step_encoder_fraction * warn:
-                self.jumps.append((t, self.last_jump))
             self.velocities.append(de / dt)
+        if abs(self.last_jump) >= cfg.step_encoder_fraction * warn:
+            self.jumps.append((t, self.last_jump))
         self.enc = (t, e)
         while self.jumps and self.jumps[0][0] < t - cfg.step_window_s - 2 * cfg.step_persistence_s:
             self.jumps.popleft()
@@ -320,12 +326,12 @@ class _Joint:
         return Level.ERROR if self.error.active else Level.WARN if self.warn.active else Level.OK
 
     def judge_step(self, t: float, r: float, e: float, confidence: float, has_encoder: bool, step_warn: float,
-                   step_error: float, cfg: MonitorConfig) -> Level:
-        """The step check of one frame (signed discrepancy ``r``, NaN without an estimate; encoder ``e``); its
-        level."""
+                   step_error: float, cfg: MonitorConfig, jump: float | None = None) -> Level:
+        """The step check of one frame (signed discrepancy ``r``, NaN without an estimate; encoder ``e``; the
+        encoder's jump since the last frame if measured, see ``_Step.encoder``); its level."""
         if cfg.step_warn_deg is None or not has_encoder or step_warn >= np.radians(STEP_OFF):
             return self.step.level
-        self.step.encoder(t, e, step_warn, cfg)
+        self.step.encoder(t, e, step_warn, cfg, jump)
         if not (np.isfinite(r) and confidence >= cfg.step_min_confidence):
             return self.step.level
         return self.step.step(t, r, step_warn, step_error, cfg)
@@ -373,11 +379,13 @@ class FaultMonitor:
     def joint_names(self) -> tuple[str, ...]:
         return self.config.joint_names
 
-    def update(self, t: float, estimate, confidence, encoder=None) -> list[JointReport]:
+    def update(self, t: float, estimate, confidence, encoder=None, encoder_jump=None) -> list[JointReport]:
         """One frame at stamp ``t`` (s): estimate (dof,) rad, confidence (dof,) in [0, 1], encoder (dof,) or None.
 
-        Encoder entries that are NaN (no value at this stamp) are not compared.  A
-        stamp before the previous one resets the monitor first.
+        Encoder entries that are NaN (no value at this stamp) are not compared.  ``encoder_jump`` (dof,) rad: the
+        encoder's largest jump since the previous frame on its full-rate stream (``EncoderBuffer.jumps``); None:
+        the step check measures it on the frames' encoder values.  A stamp before the previous one resets the
+        monitor first.
         """
         cfg = self.config
         n = len(cfg.joint_names)
@@ -390,6 +398,7 @@ class FaultMonitor:
         est = np.asarray(estimate, dtype=float).reshape(n)
         conf = np.asarray(confidence, dtype=float).reshape(n)
         enc = np.full(n, np.nan) if encoder is None else np.asarray(encoder, dtype=float).reshape(n)
+        jumps = [None] * n if encoder_jump is None else np.asarray(encoder_jump, dtype=float).reshape(n)
         est, d = nearest_twin(est, enc, self.equivalent)
         signed = wrap_angle(est - enc)
         warn_ok = cfg.checkable(conf, cfg.warn_deg)
@@ -403,7 +412,7 @@ class FaultMonitor:
             lvl, why = st.judge(t, d[j], check_warn, check_error, bool(np.isfinite(enc[j])), self._start,
                                 self.warn[j], self.error[j], cfg)
             step_lvl = st.judge_step(t, signed[j], enc[j], conf[j], bool(np.isfinite(enc[j])), self.step_warn[j],
-                                     self.step_error[j], cfg)
+                                     self.step_error[j], cfg, jumps[j])
             common.update(step=st.step.value, step_level=step_lvl, step_event=st.step.event)
             if why == "unchecked":
                 msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"

@@ -8,6 +8,11 @@ samples on both sides when there are, the nearest one otherwise (no
 extrapolation).  Each joint is looked up on its own, so split publishers and a
 bad value in one joint do not blind the others.
 
+:meth:`EncoderBuffer.jumps` gives the fault monitor's step check the encoder's own jumps between two
+image stamps, measured on the encoder's full-rate stream (:func:`encoder_jumps`): between frames an
+arm that accelerates moves away from any constant-velocity prediction by a degree or two, between
+two 100 Hz samples by hundredths of a degree; an encoder offset is a jump at any rate.
+
 Bad input never raises: :meth:`EncoderBuffer.add` returns the problems it saw
 (zero stamps, stamps going backwards, NaN/inf, missing or duplicate names,
 length mismatches) as human-readable strings, and keeps what is usable.
@@ -19,6 +24,39 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+JUMP_HISTORY = 3  # increments whose median velocity predicts the next one
+JUMP_MAX_GAP_S = 0.1  # no prediction across a longer gap between samples (a dropout's return is no jump)
+
+
+def encoder_jumps(T, Q, t0: float, t1: float, max_gap_s: float = JUMP_MAX_GAP_S) -> np.ndarray:
+    """Per joint, the largest (by size) signed jump of the encoder samples stamped in ``(t0, t1]``: an increment's
+    distance from the constant-velocity prediction (the median velocity of the ``JUMP_HISTORY`` increments before
+    it, so that one jump does not make the next increment look like one back).  ``T`` (k,) s ascending, ``Q``
+    (k, dof) rad, NaN where a sample has no value for a joint.  0 where nothing jumped or nothing can be
+    predicted (too few samples, or a gap over ``max_gap_s``)."""
+    T = np.asarray(T, dtype=float)
+    Q = np.asarray(Q, dtype=float).reshape(len(T), -1)
+    out = np.zeros(Q.shape[1])
+    for j in range(Q.shape[1]):
+        ok = np.isfinite(Q[:, j])
+        t, q = T[ok], Q[ok, j]
+        if len(t) < JUMP_HISTORY + 2:
+            continue
+        dt = np.diff(t)
+        dq = (np.diff(q) + np.pi) % (2.0 * np.pi) - np.pi
+        good = (dt > 0) & (dt <= max_gap_s)
+        v = np.where(good, dq / np.where(good, dt, 1.0), np.nan)
+        # increment i (i >= JUMP_HISTORY) against the median velocity of increments i-3 .. i-1
+        prev = sliding_window_view(v, JUMP_HISTORY)[:-1]
+        i = np.arange(JUMP_HISTORY, len(v))
+        usable = good[i] & np.isfinite(prev).all(axis=1) & (t[i + 1] > t0) & (t[i + 1] <= t1)
+        if not usable.any():
+            continue
+        jump = dq[i[usable]] - np.median(prev[usable], axis=1) * dt[i[usable]]
+        out[j] = jump[np.argmax(np.abs(jump))]
+    return out
 
 
 @dataclass(frozen=True)
@@ -193,6 +231,16 @@ class EncoderBuffer:
             f"no valid encoder value within {tol:.3f} s for "
             + ", ".join(n for n, v in zip(self.joint_names, valid, strict=True) if not v))
         return EncoderLookup(out, valid, reason)
+
+    def jumps(self, t0: float | None, t1: float) -> np.ndarray:
+        """Per joint, the encoder's largest jump in ``(t0, t1]`` (see :func:`encoder_jumps`), in the robot's joint
+        order; ``t0`` None: the last 0.1 s."""
+        t0 = t1 - 0.1 if t0 is None else t0
+        lo = max(0, bisect.bisect_right(self._t, t0) - JUMP_HISTORY - 1)
+        hi = bisect.bisect_right(self._t, t1)
+        if hi - lo < JUMP_HISTORY + 2:
+            return np.zeros(self.dof)
+        return encoder_jumps(self._t[lo:hi], np.stack(self._q[lo:hi]), t0, t1)
 
     # --- health ---------------------------------------------------------------------------
     def age(self, now: float) -> float:

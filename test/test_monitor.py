@@ -528,3 +528,45 @@ def test_step_config_is_validated():
     with pytest.raises(ValueError, match="step_window_s"):
         MonitorConfig(J, WARN, ERROR, step_warn_deg=WARN, step_error_deg=ERROR, step_hold_s=0.0)
     MonitorConfig(J, WARN, ERROR, step_warn_deg=(180.0,) * 6, step_error_deg=(180.0,) * 6)  # all off: valid
+
+
+def test_step_check_on_the_full_rate_encoder_stream_ignores_an_uneven_frame_rate():
+    """Frames dropped while the node is busy make the frames' encoder values stray from a constant-velocity
+    prediction by degrees while the arm accelerates; the full-rate stream (EncoderBuffer.jumps) does not."""
+    from armpose_ros.sync import EncoderBuffer
+
+    def enc(t):
+        q = motion(t)
+        q[0] = 1.0 * np.sin(4.0 * t)  # joint 1 accelerates hard (up to 900 deg/s^2)
+        if 12.0 <= t < 14.0:
+            q[1] += np.radians(5.0)  # a real 5 deg offset on joint 2
+        return q
+
+    def est(t):
+        q = motion(t)
+        q[0] = 1.0 * np.sin(4.0 * t)
+        # the camera's reading of joint 1 switches between two fits 6 deg apart, now and then
+        return q + np.radians(4.0 * np.sin(0.3 * t + np.arange(6)) + 6.0 * ((t % 2.5) < 1.0) * (np.arange(6) == 0))
+
+    rng = np.random.default_rng(3)
+    frames = np.arange(0.0, 16.0, DT)
+    frames = frames[rng.uniform(size=frames.size) < 0.6]  # 40 % of the frames dropped
+    buf = EncoderBuffer(J, history_s=2.0)
+    samples = np.arange(0.0, 16.05, 0.01)
+    by_frame, full = step_monitor(warn_deg=(20.0,) * 6, error_deg=(30.0,) * 6), \
+        step_monitor(warn_deg=(20.0,) * 6, error_deg=(30.0,) * 6)
+    lv_frame, lv_full, k, prev = [], [], 0, None
+    for t in frames:
+        while k < samples.size and samples[k] <= t + 0.005:
+            buf.add(samples[k], J, enc(samples[k]))
+            k += 1
+        e = buf.lookup(t).positions
+        lv_frame.append([r.level for r in by_frame.update(t, est(t), np.ones(6), e)])
+        lv_full.append([r.level for r in full.update(t, est(t), np.ones(6), e, buf.jumps(prev, t))])
+        prev = t
+    lv_frame, lv_full = np.array(lv_frame), np.array(lv_full)
+    healthy = (frames < 12.0) | (frames > 15.5)
+    assert (lv_frame[healthy, 0] >= Level.WARN).any()  # the camera's switch + a stray frame value: a false alarm
+    assert (lv_full[healthy] == Level.OK).all()
+    t_warn = first(frames, lv_full[:, 1] >= Level.WARN)
+    assert t_warn is not None and 12.0 < t_warn < 13.0  # the real offset is still found

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from armpose_ros.sync import EncoderBuffer
+from armpose_ros.sync import EncoderBuffer, encoder_jumps
 
 J = [f"joint_a{i}" for i in range(1, 7)]
 
@@ -136,3 +136,42 @@ def test_history_is_trimmed_and_staleness_by_arrival():
     assert len(b) <= 52 and b.newest_stamp == pytest.approx(1.99)
     assert not b.lookup(1.2).any  # forgotten
     assert not b.is_stale(101.1) and b.is_stale(101.3)
+
+
+# --- the encoder's own jumps on its full-rate stream (the monitor's step check)
+def _stream(T=1.0, rate=100.0):
+    t = np.arange(0.0, T, 1.0 / rate)
+    # joint 1 accelerates hard (770 deg/s^2 at the peaks), joint 2 jumps by 5 deg at 0.6 s
+    q = np.stack([1.5 * np.sin(3.0 * t), 0.2 * t + np.radians(5.0) * (t >= 0.6)], axis=1)
+    return t, q
+
+
+def test_encoder_jumps_find_an_offset_and_not_a_hard_acceleration():
+    t, q = _stream()
+    j = np.degrees(encoder_jumps(t, q, 0.55, 0.65))
+    assert abs(j[1] - 5.0) < 0.01
+    assert abs(j[0]) < 0.3  # between two 10 ms samples the prediction holds; between 33-66 ms frames it would not
+    assert np.degrees(encoder_jumps(t, q, 0.2, 0.55))[1] == pytest.approx(0.0, abs=1e-9)  # before the jump: none
+    # the increments just after a jump are not taken for jumps back (median of three velocities)
+    assert abs(np.degrees(encoder_jumps(t, q, 0.605, 0.7))[1]) < 0.01
+
+
+def test_encoder_jumps_skip_gaps_and_nans():
+    t, q = _stream()
+    keep = (t < 0.4) | (t > 0.62)  # a 0.22 s dropout around the jump: its return is not measured
+    assert np.degrees(encoder_jumps(t[keep], q[keep], 0.5, 0.7))[1] == pytest.approx(0.0, abs=1e-9)
+    q2 = q.copy()
+    q2[::2, 0] = np.nan  # joint 1 at 50 Hz (split publishers): still predicted on its own samples
+    j = np.degrees(encoder_jumps(t, q2, 0.55, 0.65))
+    assert abs(j[0]) < 1.0 and abs(j[1] - 5.0) < 0.01
+    assert (encoder_jumps(t[:4], q[:4], 0.0, 1.0) == 0.0).all()  # too few samples to predict
+
+
+def test_buffer_jumps_between_two_image_stamps():
+    t, q = _stream()
+    buf = EncoderBuffer(["a", "b"])
+    for s, row in zip(t, q, strict=True):
+        buf.add(s, ["b", "a"], [row[1], row[0]])
+    assert abs(np.degrees(buf.jumps(0.57, 0.6 + 1e-6))[1] - 5.0) < 0.01
+    assert abs(np.degrees(buf.jumps(0.6 + 1e-6, 0.63))[1]) < 0.01  # the next frame: no jump
+    assert abs(np.degrees(buf.jumps(None, 0.65))[1] - 5.0) < 0.01  # no previous frame: the last 0.1 s

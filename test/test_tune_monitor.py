@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from armpose_ros.monitor import Level, MonitorConfig
+from armpose_ros.sync import encoder_jumps
 from training.tune_monitor import Recording, check_against_monitor, choose
 
 J = tuple(f"joint_a{i}" for i in range(1, 7))
@@ -26,6 +27,8 @@ def synthetic(seed=0, n=900):
     r.est = q
     r.signed = (q - enc + np.pi) % (2 * np.pi) - np.pi
     r.disc = np.abs(r.signed)
+    # the encoder's jumps between frames, here on its 30 Hz stream itself
+    r.jump = np.array([encoder_jumps(t, enc, t[k - 1] if k else -1.0, t[k]) for k in range(n)])
     return r
 
 

@@ -45,6 +45,7 @@ from armpose_ros.monitor import (
     step_fields,
 )
 from armpose_ros.score import DiagSeries, load_ground_truth, read_joint_states, score_series
+from armpose_ros.sync import JUMP_HISTORY, encoder_jumps
 
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / "data" / "monitor_tuning"
@@ -143,6 +144,14 @@ class Recording:
         for k in range(n):
             self.est[k], self.disc[k] = nearest_twin(self.q[k], self.encoder[k], equivalent)
         self.signed = wrap_angle(self.est - self.encoder)  # what the step check looks at
+        # the encoder's jumps between frames on its 100 Hz stream, as the node measures them (EncoderBuffer.jumps)
+        self.jump = np.zeros((n, dof))
+        for k, s in enumerate(self.stamp):
+            t0 = float(self.stamp[k - 1]) if k and self.stamp[k - 1] < s else s - 0.1
+            lo = max(0, int(np.searchsorted(t_enc, t0, side="right")) - JUMP_HISTORY - 1)
+            hi = int(np.searchsorted(t_enc, s, side="right"))
+            if hi - lo >= JUMP_HISTORY + 2:
+                self.jump[k] = encoder_jumps(t_enc[lo:hi], q_enc[lo:hi], t0, s)
 
     def levels(self, cfg: MonitorConfig) -> np.ndarray:
         """(n, dof) levels the monitor reports, joint by joint (the FaultMonitor's own rules, ``_Joint.judge``; the
@@ -163,7 +172,7 @@ class Recording:
                 lvl, _why = st.judge(t, self.disc[k, j], warn_ok[k, j], error_ok[k, j], has_enc, start, warn[j],
                                      error[j], cfg)
                 step = st.judge_step(t, self.signed[k, j], self.encoder[k, j], self.conf[k, j], has_enc, s_warn[j],
-                                     s_error[j], cfg)
+                                     s_error[j], cfg, self.jump[k, j])
                 out[k, j] = int(combined(lvl, step))
         out[self.stale] = int(Level.STALE)
         return out
@@ -217,8 +226,8 @@ def choose(curves: dict, floor_deg, warn_budget: float, error_margin: float) -> 
 def check_against_monitor(rec: Recording, cfg: MonitorConfig, equivalent) -> None:
     """The fast joint-by-joint replay must give the FaultMonitor's own levels."""
     mon = FaultMonitor(cfg, equivalent=equivalent)
-    ref = np.array([[int(x.level) for x in mon.update(s, q, c, None if np.isnan(e).all() else e)]
-                    for s, q, c, e in zip(rec.stamp, rec.q, rec.conf, rec.encoder, strict=True)])
+    ref = np.array([[int(x.level) for x in mon.update(s, q, c, None if np.isnan(e).all() else e, jmp)]
+                    for s, q, c, e, jmp in zip(rec.stamp, rec.q, rec.conf, rec.encoder, rec.jump, strict=True)])
     ref[rec.stale] = int(Level.STALE)
     fast = rec.levels(cfg)
     if not np.array_equal(ref, fast):

@@ -413,8 +413,11 @@ class EstimatorNode(Node):
                         self._problem("sync", f"image not compared: {look.reason}")
                 if look.any and not look.all:
                     self._problem("sync", f"some joints not compared: {look.reason}")
+                # the encoder's jumps since the last frame, on its full-rate stream (the step check)
+                prev = self._last_processed_stamp
+                jumps = self.buffer.jumps(prev if prev is not None and prev < stamp else None, stamp)
                 before = self.monitor.levels()
-                self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc)
+                self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc, jumps)
                 self._dirty |= self.monitor.levels() != before
                 self._last_processed_stamp = stamp
         if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0:
