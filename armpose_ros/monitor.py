@@ -100,6 +100,9 @@ class MonitorConfig:
     step_min_frames: int = 4  # frames needed in the recent window (twice that in the baseline)
     step_min_confidence: float = 0.0  # frames whose joint confidence is below this are left out of the step check
     step_encoder_fraction: float = 0.5  # the encoder itself must have jumped by this fraction of the step threshold
+    # an encoder jump of the step WARN threshold on the full-rate stream (``update``'s ``encoder_jump``) raises WARN
+    # at once, whatever the camera says: between two samples 10 ms apart no arm moves like that
+    step_jump_warn: bool = False
 
     def __post_init__(self):
         n = len(self.joint_names)
@@ -218,6 +221,7 @@ class _Step:
     event: tuple | None = None  # the last alarm: (stamp, level, encoder jump, discrepancy change); kept after it clears
     value: float = np.nan  # the last change (rad)
     last_jump: float = 0.0  # the last frame's encoder jump (rad)
+    alone: bool = False  # raised by the encoder's jump alone (step_jump_warn), the camera not (yet) confirming it
 
     def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig, jump: float | None = None) -> None:
         """An encoder value at a frame and the encoder's jump since the last frame: ``jump`` when the caller
@@ -244,6 +248,15 @@ class _Step:
         if self.level != Level.OK and self.last_jump * self.enc_jump < 0 and \
                 abs(self.last_jump) >= cfg.clear_fraction * abs(self.enc_jump):
             self.restart()  # the encoder jumped back
+            return
+        if self.alone and t - self.raised_t >= cfg.step_hold_s:
+            self.restart()
+        if jump is not None and cfg.step_jump_warn and self.level == Level.OK and abs(self.last_jump) >= warn:
+            # no arm moves like that between two samples: WARN now, the camera may confirm it (ERROR) later
+            pre = [r for tr, r in self.hist if tr >= t - cfg.step_persistence_s]
+            self.level, self.ref, self.raised_t, self.enc_jump = Level.WARN, \
+                float(np.median(pre)) if pre else np.nan, t, self.last_jump
+            self.event, self.alone, self.below_since = (t, Level.WARN, self.last_jump, np.nan), True, None
 
     def _encoder_jump(self, since: float, thr: float, cfg: MonitorConfig) -> tuple[float, float]:
         """(stamp, size) of the largest encoder jump of at least ``step_encoder_fraction`` x ``thr`` since
@@ -268,7 +281,7 @@ class _Step:
         if recent.sum() < cfg.step_min_frames:
             return self.level
         m = float(np.median(rs[recent]))
-        if self.level == Level.OK:
+        if self.level == Level.OK or self.alone:  # (raised by a jump alone: the camera may still confirm it)
             if (~recent).sum() < 2 * cfg.step_min_frames:
                 self.above.clear()
                 return self.level
@@ -290,10 +303,11 @@ class _Step:
                     if size >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
                         lvl = Level.ERROR  # the jump is an ERROR's already (its run above started later)
                     self.level, self.ref, self.raised_t, self.enc_jump = lvl, pre, t, jmp
-                    self.event = (t, lvl, jmp, size)
+                    self.event, self.alone, self.below_since = (t, lvl, jmp, size), False, None
                     self.above.clear()
                     break
-            return self.level
+            if not self.alone:
+                return self.level
         # raised: the jump's size decided the level; the camera's own error keeps changing with the pose while the
         # alarm is held, so the distance from the reference only decides when it clears
         self.value = abs(float(wrap_angle(m - self.ref)))
@@ -310,6 +324,7 @@ class _Step:
     def restart(self) -> None:
         self.hist.clear()
         self.level, self.ref, self.raised_t, self.below_since, self.enc_jump = Level.OK, np.nan, None, None, 0.0
+        self.alone = False
         self.above.clear()
 
 
@@ -494,6 +509,9 @@ def combined(level: Level, step_level: Level) -> Level:
 
 
 def _step_message(level: Level, step: _Step) -> str:
+    if step.alone:
+        return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg between two samples (no arm moves like that; "
+                f"step check, WARN: the camera does not confirm it yet)")
     what = "possible encoder fault" if level == Level.ERROR else "WARN"
     return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg and the camera did not follow: the discrepancy "
             f"changed {np.degrees(step.event[3]):.1f} deg (step check, {what}; "
@@ -512,7 +530,7 @@ def step_fields(p: dict) -> dict:
                 step_error_deg=tuple(float(x) for x in p["step_error_threshold_deg"]),
                 step_window_s=float(p["step_window_s"]), step_baseline_s=float(p["step_baseline_s"]),
                 step_persistence_s=float(p["step_persistence_s"]), step_hold_s=float(p["step_hold_s"]),
-                step_encoder_fraction=float(p["step_encoder_fraction"]),
+                step_encoder_fraction=float(p["step_encoder_fraction"]), step_jump_warn=bool(p["step_jump_warn"]),
                 step_min_confidence=float(p["step_min_confidence"]))
 
 

@@ -50,6 +50,9 @@ armpose_estimator:
     step_persistence_s: 0.3
     step_hold_s: 1.5
     step_encoder_fraction: 0.5
+    # The encoder's jumps are measured on its full-rate stream; a jump of the step WARN threshold between
+    # two samples (no arm moves like that) raises WARN at once, whatever the camera says.
+    step_jump_warn: true
     step_min_confidence: 0.0
 
     # Diagnostics.

@@ -570,3 +570,48 @@ def test_step_check_on_the_full_rate_encoder_stream_ignores_an_uneven_frame_rate
     assert (lv_full[healthy] == Level.OK).all()
     t_warn = first(frames, lv_full[:, 1] >= Level.WARN)
     assert t_warn is not None and 12.0 < t_warn < 13.0  # the real offset is still found
+
+
+def test_an_encoder_jump_on_the_full_rate_stream_warns_alone_and_the_camera_can_make_it_an_error():
+    """step_jump_warn: a jump of the step WARN threshold between two encoder samples raises WARN at the frame it is
+    seen, even when the camera is too vague to confirm it; a camera that shows it makes it an ERROR."""
+    def enc(t):
+        q = motion(t)
+        if 4.0 <= t < 7.0:
+            q[3] += np.radians(10.0)
+        return q
+
+    def vague(t):  # the camera has no reading of joint 4: it confirms nothing
+        q = biased(t)
+        q[3] = np.nan
+        return q
+
+    def feed(mon, est):
+        """Levels and joint 4's messages; the jumps as EncoderBuffer.jumps reports them (at 4 s and back at 7 s)."""
+        ts, lv, msg, prev = np.arange(0.0, 10.0, DT), [], [], -1.0
+        for t in ts:
+            jump = np.zeros(6)
+            jump[3] = np.radians(10.0) * (prev < 4.0 <= t) - np.radians(10.0) * (prev < 7.0 <= t)
+            reps = mon.update(t, est(t), np.ones(6), enc(t), jump)
+            lv.append([r.level for r in reps])
+            msg.append(reps[3].message)
+            prev = t
+        return ts, np.array(lv), msg
+
+    cfg = dict(warn_deg=(40.0,) * 6, error_deg=(50.0,) * 6, step_error_deg=(8.0,) * 6, step_hold_s=1.5)
+    ts, lv, msg = feed(step_monitor(step_jump_warn=True, **cfg), vague)
+    k = np.flatnonzero(lv[:, 3] >= Level.WARN)[0]
+    assert 4.0 <= ts[k] < 4.0 + DT  # at once
+    assert "jumped +10.0 deg between two samples" in msg[k], msg[k]
+    assert (lv[(ts >= 4.0 + 1.5 + DT) & (ts < 7.0), 3] == Level.OK).all()  # cleared after the hold
+    k = np.flatnonzero(ts >= 7.0)[0]
+    assert lv[k, 3] == Level.WARN and "jumped -10.0 deg" in msg[k]  # the jump back is one too (the fault's end)
+    assert (np.delete(lv, 3, axis=1) == Level.OK).all()
+    # off: without the camera nothing raises it
+    ts, lv, _ = feed(step_monitor(step_jump_warn=False, **cfg), vague)
+    assert (lv[:, 3] == Level.OK).all()
+    # a camera that sees it confirms the jump: ERROR (10 deg is above the step ERROR threshold of 8)
+    ts, lv, msg = feed(step_monitor(step_jump_warn=True, **cfg), biased)
+    assert lv[np.flatnonzero(ts >= 4.0)[0], 3] == Level.WARN
+    k = np.flatnonzero(lv[:, 3] == Level.ERROR)[0]
+    assert 4.0 + 0.3 <= ts[k] <= 4.0 + 0.8 and "camera did not follow" in msg[k], msg[k]

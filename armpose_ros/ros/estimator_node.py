@@ -80,6 +80,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "step_encoder_fraction": (0.5, "step check: the encoder itself must jump by this fraction of the threshold within "
                                    "one frame (beyond its constant-velocity prediction); a jump of the camera's "
                                    "reading alone is not an encoder fault"),
+    "step_jump_warn": (True, "step check: an encoder jump of the step WARN threshold between two joint_states "
+                             "samples (10 ms at 100 Hz; beyond its constant-velocity prediction) raises WARN at once, "
+                             "whatever the camera says (no arm moves like that); the camera may make it an ERROR"),
     "step_min_confidence": (0.0, "step check: frames whose joint confidence is below this are left out"),
     "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),
     "clear_fraction": (0.7, "hysteresis: a level clears when the discrepancy is below this fraction of its "
