@@ -74,6 +74,7 @@ class Level(IntEnum):
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
 WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
 HELD = "level held until a check clears it"
+JUMP_ONLY = "the camera does not confirm it yet"  # in the message of an alarm raised by the encoder's jump alone
 STEP_OFF = 180.0  # a step threshold this large (or larger) is never exceeded: the joint's step check is off
 COVERAGE_WINDOW_S = 10.0
 
@@ -511,7 +512,7 @@ def combined(level: Level, step_level: Level) -> Level:
 def _step_message(level: Level, step: _Step) -> str:
     if step.alone:
         return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg between two samples (no arm moves like that; "
-                f"step check, WARN: the camera does not confirm it yet)")
+                f"step check, WARN: {JUMP_ONLY})")
     what = "possible encoder fault" if level == Level.ERROR else "WARN"
     return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg and the camera did not follow: the discrepancy "
             f"changed {np.degrees(step.event[3]):.1f} deg (step check, {what}; "

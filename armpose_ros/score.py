@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .monitor import WARN_UNCHECKED
+from .monitor import JUMP_ONLY, WARN_UNCHECKED
 
 JOINTS = [f"joint_a{i}" for i in range(1, 7)]
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
@@ -300,6 +300,7 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
             res["delay_s"] = round(float(ds.t[hit[0]] - a), 3) if hit else None
             res["message"] = ds.message[hit[0]][j] if hit else None
             res["error_delay_s"] = None
+            res["camera_delay_s"] = None
         else:
             alarm = [k for k in np.flatnonzero(win) if ds.level[k, j] in (WARN, ERROR)]
             error = [k for k in np.flatnonzero(win) if ds.level[k, j] == ERROR]
@@ -307,6 +308,9 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
             res["detected"] = bool(alarm)
             res["delay_s"] = round(float(ds.t[alarm[0]] - a), 3) if alarm else None
             res["error_delay_s"] = round(float(ds.t[error[0]] - a), 3) if error else None
+            # the first alarm with the camera's evidence (not the encoder's implausible jump alone)
+            seen = [k for k in alarm if JUMP_ONLY not in ds.message[k][j]]
+            res["camera_delay_s"] = round(float(ds.t[seen[0]] - a), 3) if seen else None
             k = alarm[0] if alarm else None
             res["image_stamp_delay_s"] = (round(float(ds.image_stamp[k] - t0 - a), 3)
                                           if k is not None and math.isfinite(ds.image_stamp[k]) else None)
@@ -411,7 +415,8 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                       "detection_rate": round(len(det) / len(fk), 3) if fk else None,
                       "delay_median_s": round(float(np.median(delays)), 3) if delays else None,
                       "delay_max_s": round(float(np.max(delays)), 3) if delays else None,
-                      "error_detected": sum(f.get("error_delay_s") is not None for f in fk)}
+                      "error_detected": sum(f.get("error_delay_s") is not None for f in fk),
+                      "camera_detected": sum(f.get("camera_delay_s") is not None for f in fk)}
 
     def required(f):  # the acceptance: offsets >= 5 deg on joints 1-3, >= 10 deg on joints 4-5
         if f["kind"] != "offset" or f["joint"] == "all":
@@ -435,6 +440,9 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                                             if healthy_min else None},
         "offsets_detected_within_1s": {"pass": len(req_ok) == len(req) and len(req) > 0, "required": len(req),
                                        "detected_in_time": len(req_ok),
+                                       "camera_confirmed_in_time": sum(
+                                           f.get("camera_delay_s") is not None and f["camera_delay_s"] <= delay_limit_s
+                                           for f in req),
                                        "missed": [f"{f['bag']}: {f['joint_name']} {f['size']:+g} deg at "
                                                   f"{f['start']:.1f} s (delay {f['delay_s']}"
                                                   + (f"; its statuses checked WARN in {f['warn_checked_fraction']:.0%}"
@@ -528,13 +536,16 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
             detail += "; missed: " + "; ".join(c["missed"])
         L.append(f"| {k.replace('_', ' ')} | {'PASS' if c['pass'] else 'FAIL'} | {detail} |")
     L += ["", "## Faults by kind", "", "Detected: WARN or ERROR on the faulty joint (STALE for a dropout); delay from "
-          "the fault's start to the alarm on /diagnostics.", "",
-          "| kind | faults | detected | rate | delay median (s) | delay max (s) | reached ERROR |",
-          "|---|---|---|---|---|---|---|"]
+          "the fault's start to the alarm on /diagnostics. Seen by the camera: an alarm with the camera's evidence (an "
+          "absolute threshold, or a step the camera did not follow), not only the encoder's implausible jump "
+          f"(\"{JUMP_ONLY}\").", "",
+          "| kind | faults | detected | rate | delay median (s) | delay max (s) | reached ERROR | seen by the camera |",
+          "|---|---|---|---|---|---|---|---|"]
     for k, v in s["faults_by_kind"].items():
         if v["count"]:
             L.append(f"| {k} | {v['count']} | {v['detected']} | {_fmt(v['detection_rate'])} | "
-                     f"{_fmt(v['delay_median_s'])} | {_fmt(v['delay_max_s'])} | {v['error_detected']} |")
+                     f"{_fmt(v['delay_median_s'])} | {_fmt(v['delay_max_s'])} | {v['error_detected']} | "
+                     f"{v.get('camera_detected', '-')} |")
     req = s["criteria"].get("offsets_detected_within_1s", {})
     ck = {True: [], False: []}
     for f in s["faults"]:
@@ -583,11 +594,12 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
                      f"{o['low_confidence_fraction']:.2f} | {_fmt(o['first_low_confidence_s'])} | "
                      f"{'yes' if o['any_error'] else 'no'} | {vis} |")
     L += ["", "## Every fault", "", "| bag | kind | joint | window (s) | size | detected | delay (s) | "
-          "ERROR delay (s) | max encoder error (deg) |", "|---|---|---|---|---|---|---|---|---|"]
+          "ERROR delay (s) | camera delay (s) | max encoder error (deg) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for f in s["faults"][:400]:
         L.append(f"| {f['bag']} | {f['kind']} | {f['joint_name']} | {f['start']:.1f}-{f['end']:.1f} | "
                  f"{_fmt(f['size'], 1)} {f['unit']} | {'yes' if f['detected'] else 'NO'} | {_fmt(f['delay_s'])} | "
-                 f"{_fmt(f.get('error_delay_s'))} | {_fmt(f.get('max_encoder_error_deg'), 1)} |")
+                 f"{_fmt(f.get('error_delay_s'))} | {_fmt(f.get('camera_delay_s'))} | "
+                 f"{_fmt(f.get('max_encoder_error_deg'), 1)} |")
     plots = [p for b in s["bags"] for p in b["plots"]]
     if plots:
         L += ["", "## Plots", ""]

@@ -51,6 +51,9 @@ def _timeline():
             msg[1] = "encoder agrees with the camera; ERROR threshold only (too vague for WARN)"
         if 12.5 <= t < 13.5:
             msg[3] = "cannot be checked now (low confidence)"  # during the missed a4 offset
+        if 5.6 <= t < 6.2:  # the a2 offset's first alarms: the encoder's jump alone, the camera confirms it at 6.25
+            msg[1] = ("encoder jumped +10.0 deg between two samples (no arm moves like that; step check, WARN: "
+                      "the camera does not confirm it yet)")
         rows.append((t, lv, msg))
     return rows
 
@@ -113,6 +116,7 @@ def test_score_of_a_known_recording(scenario_bag, recording, tmp_path):
     off2, off4, drop = sc.faults
     assert off2["detected"] and off2["delay_s"] == pytest.approx(0.75) and off2["error_delay_s"] == pytest.approx(0.75)
     assert off2["image_stamp_delay_s"] == pytest.approx(0.70)
+    assert off2["camera_delay_s"] == pytest.approx(1.25)  # the first alarm with the camera's evidence
     assert off2["max_encoder_error_deg"] == pytest.approx(10.0, abs=1e-6) and off2["exceeds_error_at"] == 0.0
     assert not off4["detected"] and off4["delay_s"] is None
     # statuses at 12.0, 12.25, ..., 15.0 (the fault + 1 s grace): 4 of the 13 could not check a4
@@ -146,9 +150,10 @@ def test_false_alarm_on_a_healthy_stretch_and_the_report(scenario_bag, recording
     assert fa["list"][0]["duration_s"] == pytest.approx(0.75)
     assert s["healthy_min"] == pytest.approx((4 + 3 + 2 + 10) / 60.0, abs=1e-3)  # [1,5) [9,12) [15,17) [20,30)
     assert s["faults_by_kind"]["offset"] == {"count": 2, "detected": 1, "detection_rate": 0.5, "delay_median_s": 0.75,
-                                             "delay_max_s": 0.75, "error_detected": 1}
+                                             "delay_max_s": 0.75, "error_detected": 1, "camera_detected": 1}
     c = s["criteria"]
     assert not c["offsets_detected_within_1s"]["pass"] and c["offsets_detected_within_1s"]["required"] == 2
+    assert c["offsets_detected_within_1s"]["camera_confirmed_in_time"] == 0  # the a2 offset: by the camera at 1.25 s
     assert "joint_a4 +12 deg at 12.0 s (delay None; its statuses checked WARN in 69%, ERROR in 69%)" in \
         c["offsets_detected_within_1s"]["missed"][0]
     # the a2 ERROR lasts until 9.5 s, 0.5 s into the healthy stretch that starts 1 s after the fault

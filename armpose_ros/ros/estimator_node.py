@@ -419,9 +419,11 @@ class EstimatorNode(Node):
                 # the encoder's jumps since the last frame, on its full-rate stream (the step check)
                 prev = self._last_processed_stamp
                 jumps = self.buffer.jumps(prev if prev is not None and prev < stamp else None, stamp)
-                before = self.monitor.levels()
+                # a level change, or a step alarm's new evidence (e.g. the camera now confirms an encoder jump),
+                # is published at once
+                before = [(r.level, r.step_event) for r in self.monitor.reports()]
                 self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc, jumps)
-                self._dirty |= self.monitor.levels() != before
+                self._dirty |= [(r.level, r.step_event) for r in self.monitor.reports()] != before
                 self._last_processed_stamp = stamp
         if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0:
             t2 = time.perf_counter()
