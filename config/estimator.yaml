@@ -36,8 +36,8 @@ armpose_estimator:
     min_confidence: 0.99
 
     # Step check: an encoder offset is a jump of the encoder against the camera. WARN / ERROR when the
-    # encoder itself jumps (step_encoder_fraction of the threshold within one frame, beyond its constant-
-    # velocity prediction) and the median signed discrepancy of the last step_window_s moves by the
+    # encoder itself jumps (step_encoder_fraction of the threshold between two joint_states samples,
+    # beyond its constant-velocity prediction) and the median signed discrepancy of the last step_window_s moves by the
     # threshold from its median over the step_baseline_s before, for step_persistence_s. It clears when
     # the encoder jumps back, or after step_hold_s (the event stays in "last step alarm"). 180: off
     # (ERROR: WARN only). Chosen on 12 bags of another seed (reports/runs/2026-12-13_step/README.md;

@@ -77,9 +77,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "step_persistence_s": (0.3, "step check: the change must exceed its threshold this long (s)"),
     "step_hold_s": (1.5, "step check: an alarm whose encoder does not jump back clears after this long (s); the "
                          "event stays in the joint status's 'last step alarm'"),
-    "step_encoder_fraction": (0.5, "step check: the encoder itself must jump by this fraction of the threshold within "
-                                   "one frame (beyond its constant-velocity prediction); a jump of the camera's "
-                                   "reading alone is not an encoder fault"),
+    "step_encoder_fraction": (0.5, "step check: the encoder itself must jump by this fraction of the threshold "
+                                   "between two joint_states samples (beyond its constant-velocity prediction); a "
+                                   "jump of the camera's reading alone is not an encoder fault"),
     "step_jump_warn": (True, "step check: an encoder jump of the step WARN threshold between two joint_states "
                              "samples (10 ms at 100 Hz; beyond its constant-velocity prediction) raises WARN at once, "
                              "whatever the camera says (no arm moves like that); the camera may make it an ERROR"),
@@ -172,7 +172,7 @@ class EstimatorNode(Node):
         self._last_image_arrival: float | None = None
         self._last_image_stamp: float | None = None
         self._last_processed_stamp: float | None = None
-        self._last_published_levels = None
+        self._last_published_state = None
         self._last_diag_time = -math.inf
         self.setup_error = ""
         self.estimator = None
@@ -502,16 +502,18 @@ class EstimatorNode(Node):
         self._maybe_publish_diagnostics()
 
     def _maybe_publish_diagnostics(self) -> None:
-        """Publish /diagnostics when a level changed or the period is over (in order: under the lock)."""
+        """Publish /diagnostics when a level or a step alarm's evidence changed, or the period is over (in order:
+        under the lock)."""
         now = time.monotonic()
         with self._lock:
             if not self._running:  # destroy_node ran (or waits for this callback): the handles are going away
                 return
             statuses = self.build_statuses(now)
-            levels = tuple(s.level for s in statuses)
-            if levels == self._last_published_levels and now - self._last_diag_time < self._diag_period:
+            levels = (tuple(s.level for s in statuses),
+                      tuple(r.step_event for r in self.monitor.reports()) if self.monitor is not None else ())
+            if levels == self._last_published_state and now - self._last_diag_time < self._diag_period:
                 return
-            self._last_published_levels = levels
+            self._last_published_state = levels
             self._last_diag_time = now
             arr = DiagnosticArray()
             arr.header.stamp = self.get_clock().now().to_msg()
