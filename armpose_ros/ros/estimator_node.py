@@ -643,6 +643,9 @@ def spin(make_node, args=None) -> None:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:  # rclpy's RCLError: a SIGINT shut the context down while the executor built its wait set
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
