@@ -24,7 +24,6 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 JUMP_HISTORY = 3  # increments whose median velocity predicts the next one
 JUMP_MAX_GAP_S = 0.1  # no prediction across a longer gap between samples (a dropout's return is no jump)
@@ -38,25 +37,35 @@ def encoder_jumps(T, Q, t0: float, t1: float, max_gap_s: float = JUMP_MAX_GAP_S)
     predicted (too few samples, or a gap over ``max_gap_s``)."""
     T = np.asarray(T, dtype=float)
     Q = np.asarray(Q, dtype=float).reshape(len(T), -1)
+    if np.isfinite(Q).all():  # the usual case: every sample has every joint, one pass for all
+        return _jumps(T, Q, t0, t1, max_gap_s)
     out = np.zeros(Q.shape[1])
     for j in range(Q.shape[1]):
         ok = np.isfinite(Q[:, j])
-        t, q = T[ok], Q[ok, j]
-        if len(t) < JUMP_HISTORY + 2:
-            continue
-        dt = np.diff(t)
-        dq = (np.diff(q) + np.pi) % (2.0 * np.pi) - np.pi
-        good = (dt > 0) & (dt <= max_gap_s)
-        v = np.where(good, dq / np.where(good, dt, 1.0), np.nan)
-        # increment i (i >= JUMP_HISTORY) against the median velocity of increments i-3 .. i-1
-        prev = sliding_window_view(v, JUMP_HISTORY)[:-1]
-        i = np.arange(JUMP_HISTORY, len(v))
-        usable = good[i] & np.isfinite(prev).all(axis=1) & (t[i + 1] > t0) & (t[i + 1] <= t1)
-        if not usable.any():
-            continue
-        jump = dq[i[usable]] - np.median(prev[usable], axis=1) * dt[i[usable]]
-        out[j] = jump[np.argmax(np.abs(jump))]
+        out[j] = _jumps(T[ok], Q[ok, j:j + 1], t0, t1, max_gap_s)[0]
     return out
+
+
+def _jumps(t: np.ndarray, q: np.ndarray, t0: float, t1: float, max_gap_s: float) -> np.ndarray:
+    """encoder_jumps for samples (k,) x (k, dof) without NaN."""
+    out = np.zeros(q.shape[1])
+    if len(t) < JUMP_HISTORY + 2:
+        return out
+    dt = np.diff(t)
+    dq = (np.diff(q, axis=0) + np.pi) % (2.0 * np.pi) - np.pi
+    good = (dt > 0) & (dt <= max_gap_s)
+    v = dq / np.where(good, dt, np.nan)[:, None]
+    # increment i (i >= JUMP_HISTORY) against the median velocity of increments i-3 .. i-1
+    i = np.arange(JUMP_HISTORY, len(dt))
+    usable = good[i] & (t[i + 1] > t0) & (t[i + 1] <= t1)
+    for k in range(1, JUMP_HISTORY + 1):
+        usable &= good[i - k]
+    if not usable.any():
+        return out
+    i = i[usable]
+    prev = np.stack([v[i - k] for k in range(1, JUMP_HISTORY + 1)])  # (3, n, dof)
+    jump = dq[i] - np.median(prev, axis=0) * dt[i][:, None]
+    return jump[np.argmax(np.abs(jump), axis=0), np.arange(q.shape[1])]
 
 
 @dataclass(frozen=True)
