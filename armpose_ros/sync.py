@@ -37,6 +37,10 @@ def encoder_jumps(T, Q, t0: float, t1: float, max_gap_s: float = JUMP_MAX_GAP_S)
     predicted (too few samples, or a gap over ``max_gap_s``)."""
     T = np.asarray(T, dtype=float)
     Q = np.asarray(Q, dtype=float).reshape(len(T), -1)
+    # only the samples in (t0, t1] and the increments before them that predict the first one
+    lo = max(0, int(np.searchsorted(T, t0, side="right")) - JUMP_HISTORY - 1)
+    hi = int(np.searchsorted(T, t1, side="right"))
+    T, Q = T[lo:hi], Q[lo:hi]
     if np.isfinite(Q).all():  # the usual case: every sample has every joint, one pass for all
         return _jumps(T, Q, t0, t1, max_gap_s)
     out = np.zeros(Q.shape[1])
@@ -245,6 +249,7 @@ class EncoderBuffer:
         """Per joint, the encoder's largest jump in ``(t0, t1]`` (see :func:`encoder_jumps`), in the robot's joint
         order; ``t0`` None: the last 0.1 s."""
         t0 = t1 - 0.1 if t0 is None else t0
+        # slice the lists before stacking them (encoder_jumps would slice the arrays the same way)
         lo = max(0, bisect.bisect_right(self._t, t0) - JUMP_HISTORY - 1)
         hi = bisect.bisect_right(self._t, t1)
         if hi - lo < JUMP_HISTORY + 2:

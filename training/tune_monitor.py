@@ -45,7 +45,7 @@ from armpose_ros.monitor import (
     step_fields,
 )
 from armpose_ros.score import DiagSeries, load_ground_truth, read_joint_states, score_series
-from armpose_ros.sync import JUMP_HISTORY, encoder_jumps
+from armpose_ros.sync import encoder_jumps
 
 ROOT = Path(__file__).resolve().parent.parent
 WORK = ROOT / "data" / "monitor_tuning"
@@ -148,10 +148,7 @@ class Recording:
         self.jump = np.zeros((n, dof))
         for k, s in enumerate(self.stamp):
             t0 = float(self.stamp[k - 1]) if k and self.stamp[k - 1] < s else s - 0.1
-            lo = max(0, int(np.searchsorted(t_enc, t0, side="right")) - JUMP_HISTORY - 1)
-            hi = int(np.searchsorted(t_enc, s, side="right"))
-            if hi - lo >= JUMP_HISTORY + 2:
-                self.jump[k] = encoder_jumps(t_enc[lo:hi], q_enc[lo:hi], t0, s)
+            self.jump[k] = encoder_jumps(t_enc, q_enc, t0, s)
 
     def levels(self, cfg: MonitorConfig) -> np.ndarray:
         """(n, dof) levels the monitor reports, joint by joint (the FaultMonitor's own rules, ``_Joint.judge``; the
