@@ -56,6 +56,16 @@ class Estimate:
 
 
 @dataclass(frozen=True)
+class FirstStage:
+    """What :meth:`Estimator.first_stage` gives :meth:`Estimator.second_stage`."""
+
+    image: np.ndarray  # (H, W, 3) uint8 RGB, the camera image (the fovea reads it again)
+    P: np.ndarray  # (m, 3) P_predict of the perspective generator, base frame (m)
+    timings: dict[str, float]  # preprocess, onnx (s)
+    average_s: float = 0.0  # averaging the views (s), counted in the fit's time
+
+
+@dataclass(frozen=True)
 class CameraTolerance:
     focal_rel: float = 0.01  # relative focal length difference
     center_px: float = 2.0  # principal point difference
@@ -164,7 +174,7 @@ class Estimator:
         """Full camera image (H, W, 3) uint8 RGB -> :class:`Estimate`; ``ValueError`` on a bad image."""
         t0 = time.perf_counter()
         x = self.runtime.preprocess(image_rgb)
-        t1 = time.perf_counter()
+        t_pre = time.perf_counter() - t0
         fovea = getattr(self.runtime, "fovea", None)  # a runtime without a second stage (or a test double)
         ahead = None
         if fovea is not None and self.overlap_fovea and self.track and self._anchor_still:
@@ -172,10 +182,28 @@ class Estimator:
             # put it, on the other core, while the first stage runs; kept if this frame's first stage puts the wrist
             # within overlap_tolerance_m of there, else read again (so a moving wrist costs no wasted reads)
             ahead = self._executor().submit(fovea.read, [image_rgb], self._anchor_prev[None])
+        return self.second_stage(self._generate(image_rgb, x, t_pre), stamp, ahead)
+
+    def first_stage(self, image_rgb: np.ndarray) -> FirstStage:
+        """Preprocess and the perspective generator: the image's ``P_predict`` before the fovea.  Keeps no state, so
+        the node can run it for the next frame while :meth:`second_stage` finishes this one."""
+        t0 = time.perf_counter()
+        x = self.runtime.preprocess(image_rgb)
+        return self._generate(image_rgb, x, time.perf_counter() - t0)
+
+    def _generate(self, image_rgb, x, t_pre: float) -> FirstStage:
+        t1 = time.perf_counter()
         clouds = self.runtime.run(x)[0]  # (n, m, 3) in the viewpoint frames
         t2 = time.perf_counter()
         P = self.fitter.average_views(clouds, self._T_V)
+        return FirstStage(image_rgb, P, {"preprocess": t_pre, "onnx": t2 - t1}, time.perf_counter() - t2)
+
+    def second_stage(self, first: FirstStage, stamp: float | None = None, ahead=None) -> Estimate:
+        """The fovea (when the model has one) and the fit of a :meth:`first_stage`; frames in order (it tracks the
+        previous estimate).  ``ahead``: a fovea read already running at the previous frame's anchor."""
+        image_rgb, P = first.image, np.array(first.P, dtype=float, copy=True)
         t_f = time.perf_counter()
+        fovea = getattr(self.runtime, "fovea", None)
         overlapped = False
         if fovea is not None:
             A = fovea.anchors(P[None])
@@ -190,6 +218,7 @@ class Estimator:
             P[fovea.index] = X[0]
             self._anchor_still, self._anchor_prev = bool(still), A[0]
         t_fovea = time.perf_counter() - t_f
+        t2 = time.perf_counter()
         mask = np.isfinite(P).all(axis=1)
         q_ref = self._q_prev if (self.track and self._q_prev is not None) else None
         res = self.fitter.fit(P, mask=None if mask.all() else mask, q_ref=q_ref)
@@ -198,7 +227,7 @@ class Estimator:
         self._q_prev = q
         return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
                         points=P, residual=np.asarray(res.residual), stamp=stamp,
-                        timings={"preprocess": t1 - t0, "onnx": t2 - t1, "fovea": t_fovea, "fit": t3 - t2 - t_fovea},
+                        timings={**first.timings, "fovea": t_fovea, "fit": t3 - t2 + first.average_s},
                         fovea_overlapped=overlapped,
                         iterations=int(res.iterations), mode=str(res.mode))
 

@@ -41,6 +41,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from machine import cpu_name  # noqa: E402
 
 SHIPPED = ROOT / "models" / "kr6r900sixx.onnx"
 TARGET_P50_MS, TARGET_P99_MS = 20.0, 40.0
@@ -240,6 +243,7 @@ def run(args) -> dict:
     rclpy.init()
     params = [Parameter("model_path", value=str(args.model)), Parameter("onnx_threads", value=args.threads),
               Parameter("overlap_fovea", value=args.overlap_fovea == "on"),
+              Parameter("pipelined", value=args.pipelined == "on"),
               Parameter("fit_mode", value=args.fit_mode), Parameter("image_reliability", value=args.reliability)]
     node = EstimatorNode(frame_hook=hook, parameter_overrides=params)
     if not node.ready:
@@ -303,12 +307,13 @@ def run(args) -> dict:
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "model": {"path": str(args.model), "name": model_name, "shipped": Path(args.model).resolve() == SHIPPED},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "processor": platform.processor() or platform.machine()},
+                    "processor": platform.processor() or platform.machine(), "cpu": cpu_name()},
         "settings": {"frames": args.frames, "warmup": args.warmup, "rate_hz": args.rate, "threads": args.threads,
                      "fit_mode": args.fit_mode, "image": "640x480 rgb8", "image_qos": args.reliability,
                      "dds_profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"),
                      "images": args.images, "debug_subscriber": args.debug_subscriber,
-                     "overlap_fovea": args.overlap_fovea == "on"},
+                     "overlap_fovea": args.overlap_fovea == "on" and args.pipelined != "on",
+                     "pipelined": args.pipelined == "on"},
         "stages_ms": stages,
         "fovea_overlapped_frames": int(sum(bool(r.get("fovea_overlapped")) for r in recs)),
         "fit_split_ms": split,
@@ -340,8 +345,10 @@ def markdown(r: dict) -> str:
         f"{'' if r['model']['shipped'] else ', NOT the shipped model'}),"
         f" {r['settings']['frames']} frames of {r['settings']['image']} at {r['settings']['rate_hz']} Hz"
         f" ({r['settings']['images']}), onnxruntime threads {r['settings']['threads']}"
+        f"{', pipelined (two workers)' if r['settings'].get('pipelined') else ', one frame at a time'}"
         f"{', fovea overlapped' if r['settings'].get('overlap_fovea') else ''}, fit mode"
-        f" `{r['settings']['fit_mode']}`; {r['machine']['cpus']} CPUs, {r['machine']['platform']}; {r['date']}.",
+        f" `{r['settings']['fit_mode']}`; {r['machine']['cpus']} CPUs ({r['machine'].get('cpu', 'cpu not recorded')}),"
+        f" {r['machine']['platform']}; {r['date']}.",
         "",
         "| stage | p50 (ms) | p99 (ms) |",
         "|---|---:|---:|",
@@ -405,6 +412,8 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=int(PARAMETERS["onnx_threads"][0]),
                     help="onnxruntime intra-op threads (default: the node's)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
+    ap.add_argument("--pipelined", choices=["on", "off"], default="on" if PARAMETERS["pipelined"][0] else "off",
+                    help="the node's pipelined parameter (default: the node's)")
     ap.add_argument("--overlap-fovea", choices=["on", "off"],
                     default="on" if PARAMETERS["overlap_fovea"][0] else "off",
                     help="the node's overlap_fovea parameter (default: the node's)")

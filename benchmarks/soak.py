@@ -34,6 +34,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from machine import cpu_name  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 GROWTH_LIMIT_MB = 50.0
@@ -101,7 +104,8 @@ def markdown(r: dict) -> str:
          f"{run['minutes']:.1f} minutes of a {run['bag_seconds']:.0f} s bag looped at {run['image_rate']:.0f} Hz "
          f"(stamps shifted every loop), estimator **{run['estimator']}**"
          + (f" ({run['model']})" if run.get("model") else "") + f", node as a {run['node']}; {run['date']}, "
-         f"{run['machine']}, {run['cpus']} CPUs.", "", "| criterion | result | |", "|---|---|---|"]
+         f"{run['machine']}, {run['cpus']} CPUs ({run.get('cpu', 'cpu not recorded')}).", "",
+         "| criterion | result | |", "|---|---|---|"]
     for k, c in a["criteria"].items():
         L.append(f"| {k.replace('_', ' ')} | {'PASS' if c['pass'] else 'FAIL'} | "
                  + ", ".join(f"{x}: {y}" for x, y in c.items() if x != "pass") + " |")
@@ -209,7 +213,7 @@ def main(argv=None) -> int:
                  "bag": str(bag), "bag_seconds": sc.duration, "image_rate": sc.image_rate, "loops": st.loops,
                  "estimator": a.estimator, "model": str(model) if a.estimator == "model" else None,
                  "node": "in-process node" if a.in_process else "child process", "machine": platform.platform(),
-                 "cpus": os.cpu_count(), "max_replay_lateness_s": round(st.max_lateness_s, 4),
+                 "cpus": os.cpu_count(), "cpu": cpu_name(), "max_replay_lateness_s": round(st.max_lateness_s, 4),
                  "dds_profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"),
                  "published": st.published},
          "analysis": analyse(samples, a.warmup_min if a.minutes > 2 * a.warmup_min else 0.0, a.minutes),

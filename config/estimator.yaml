@@ -69,6 +69,10 @@ armpose_estimator:
     # the first stage and kept when this frame's first stage agrees within 1 cm; otherwise, and with false,
     # the two run one after the other (rendered 30 Hz sequences: half the frames, 1.5-2 ms less a frame).
     overlap_fovea: true
+    # Two worker threads: the first network reads the newest frame while the fovea and the fit of the frame
+    # before run (overlap_fovea is then moot). On a CPU too slow for one frame per camera period this keeps
+    # up with the camera instead of dropping frames; false: one frame at a time (see README, "Latency").
+    pipelined: true
     fit_mode: refine                    # paper | refine
     # reliable | best_effort. A reliable subscription needs a reliable publisher (image_transport's
     # default); best_effort matches any publisher, but Fast DDS with its default configuration loses

@@ -38,6 +38,24 @@ def test_estimate_from_an_image_with_the_tiny_onnx_model(estimator):
     assert estimator.joint_names == [f"joint_a{i}" for i in range(1, 7)] and estimator.model_name == "tiny"
 
 
+def test_first_and_second_stage_give_what_estimate_gives(estimator):
+    """The node's pipelined path (the two stages in two threads) must publish the same angles as one call."""
+    rng = np.random.default_rng(3)
+    imgs = [rng.integers(0, 256, size=(480, 640, 3), dtype=np.uint8) for _ in range(3)]
+    estimator.reset()
+    whole = [estimator.estimate(img, stamp=float(k)) for k, img in enumerate(imgs)]
+    estimator.reset()
+    firsts = [estimator.first_stage(img) for img in imgs]  # all first stages ahead, as the pipeline may run them
+    staged = [estimator.second_stage(f, stamp=float(k)) for k, f in enumerate(firsts)]
+    for a, b in zip(whole, staged, strict=True):
+        np.testing.assert_allclose(b.q, a.q, atol=1e-9)
+        np.testing.assert_allclose(b.confidence, a.confidence, atol=1e-9)
+        np.testing.assert_allclose(b.points, a.points, atol=1e-9)
+        assert b.stamp == a.stamp and set(b.timings) == set(a.timings)
+    with pytest.raises(ValueError, match="calibration is 640x480"):
+        estimator.first_stage(np.zeros((240, 320, 3), np.uint8))
+
+
 def test_wrong_image_size_is_a_value_error(estimator):
     with pytest.raises(ValueError, match="calibration is 640x480"):
         estimator.estimate(np.zeros((240, 320, 3), np.uint8))

@@ -72,6 +72,36 @@ class LookupEstimator:
                         points=np.zeros((4, 3)), stamp=stamp, timings={"preprocess": 0.0, "onnx": 0.0, "fit": 0.0})
 
 
+class StagedLookupEstimator(LookupEstimator):
+    """The lookup double split into the estimator's two stages (each taking ``stage_s``), recording which thread ran
+    each stage of which frame and when."""
+
+    def __init__(self, robot, camera, stage_s: float = 0.05, fail_first_on=()):
+        super().__init__(robot, camera)
+        self.stage_s, self.fail_first_on = stage_s, set(fail_first_on)
+        self.log: list[tuple[str, float, float, float, str]] = []  # (stage, image tag, start, end, thread)
+        self._log_lock = threading.Lock()
+
+    def _record(self, stage, tag, t0):
+        with self._log_lock:
+            self.log.append((stage, tag, t0, time.monotonic(), threading.current_thread().name))
+
+    def first_stage(self, image_rgb):
+        t0, tag = time.monotonic(), float(image_rgb[0, 0, 0])
+        if tag in self.fail_first_on:
+            raise ValueError(f"first stage refuses image {tag:g}")
+        time.sleep(self.stage_s)
+        self._record("first", tag, t0)
+        return np.array(image_rgb)
+
+    def second_stage(self, first, stamp=None):
+        t0 = time.monotonic()
+        time.sleep(self.stage_s)
+        est = self.estimate(first, stamp)
+        self._record("second", float(first[0, 0, 0]), t0)
+        return est
+
+
 class Driver:
     """The other side of the node: publishes image and joint_states, records what comes out."""
 
@@ -339,6 +369,60 @@ def test_frames_arriving_while_busy_are_dropped_and_counted(make_node):
     assert max(node._latency._v) < 0.5  # bounded: never a queue of frames
     arr = drv.wait_diag(lambda a: int(values(status(a, "pipeline"))["frames dropped (busy)"]) >= 3)
     assert arr is not None
+
+
+def _tagged_image(drv, tag):
+    img = drv.image.copy()
+    img[0, 0, 0] = tag  # the staged double reads it back to name the frame
+    return encode_rgb(img)[0]
+
+
+def test_pipelined_stages_overlap_in_two_threads_and_keep_frame_order(make_node, robot_and_camera):
+    est = StagedLookupEstimator(*robot_and_camera, stage_s=0.05)
+    node, drv = make_node(estimator=est)
+    assert node.pipelined and len(node._workers) == 2
+    t0 = 5000.0
+    for k in range(6):  # one frame every 60 ms: each stage (50 ms) keeps up, the two together (100 ms) would not
+        drv.send_joints(t0 + 0.06 * k, np.zeros(6))
+        drv.send_image(t0 + 0.06 * k, data=_tagged_image(drv, k + 1), wait=False)
+        time.sleep(0.06)
+    last = to_time(t0 + 0.3)
+    assert drv.wait_until(lambda: any(e.header.stamp == last for e in drv.estimates), 5.0)
+    stamps = [e.header.stamp.sec + 1e-9 * e.header.stamp.nanosec for e in drv.estimates]
+    assert stamps == sorted(stamps) and len(stamps) == 6 and node.counts["dropped"] == 0
+    first = {tag: (a, b, th) for st, tag, a, b, th in est.log if st == "first"}
+    second = {tag: (a, b, th) for st, tag, a, b, th in est.log if st == "second"}
+    assert {th for _, _, th in first.values()} == {"armpose_estimator_worker"}
+    assert {th for _, _, th in second.values()} == {"armpose_estimator_second"}
+    # the first stage of a frame ran while the frame before was in its second stage
+    overlapping = [k for k in range(2, 7) if first[k][0] < second[k - 1][1]]
+    assert len(overlapping) >= 3, est.log
+
+
+def test_pipelined_drops_the_older_first_stage_and_reports_a_failed_one(make_node, robot_and_camera):
+    est = StagedLookupEstimator(*robot_and_camera, stage_s=0.02, fail_first_on={3})
+    est.delay = 0.15  # the second stage is the slow one: first stages pile up in its slot
+    node, drv = make_node(estimator=est)
+    t0 = 6000.0
+    for k in range(8):
+        drv.send_joints(t0 + 0.03 * k, np.zeros(6))
+        drv.send_image(t0 + 0.03 * k, data=_tagged_image(drv, k + 1), wait=False)
+        time.sleep(0.03)
+    last = to_time(t0 + 0.21)
+    assert drv.wait_until(lambda: any(e.header.stamp == last for e in drv.estimates), 5.0)
+    assert node.counts["dropped"] >= 2 and node.counts["failed"] == 1
+    assert node.counts["processed"] + node.counts["dropped"] + node.counts["failed"] <= 8
+    arr = drv.wait_diag(lambda a: "first stage refuses image 3" in values(status(a, "pipeline")).get(
+        "problem: estimate", ""))
+    assert arr is not None and status(arr, "pipeline").level == WARN
+
+
+def test_pipelined_false_runs_one_frame_at_a_time(make_node, robot_and_camera):
+    est = StagedLookupEstimator(*robot_and_camera, stage_s=0.0)
+    node, drv = make_node({"pipelined": False}, estimator=est)
+    assert not node.pipelined and len(node._workers) == 1
+    assert drv.frame(7000.0, np.zeros(6)) is not None
+    assert est.log == []  # estimate() in one call, not the stages
 
 
 # --- bad input: a diagnostic each, and the node goes on --------------------------------------

@@ -7,7 +7,10 @@ predicted cloud, PointCloud2 in the base frame).  See the README's "Estimator no
 
 Threading: the image callback only stores the newest image (replacing, and counting as
 dropped, one that was not processed yet); a worker thread estimates, so the executor stays
-free for joint states and timers and latency never piles up.  Every failure of one input is
+free for joint states and timers and latency never piles up.  ``pipelined`` (default): two
+workers, the first network of the newest frame in one while the fovea and fit of the frame
+before run in the other, the newest first stage waiting (one slot, older ones dropped and
+counted), so both cores work on a CPU too slow for one frame per camera period.  Every failure of one input is
 caught, reported on the pipeline status and logged (throttled); the node goes on.
 """
 from __future__ import annotations
@@ -101,6 +104,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "overlap_fovea": (True, "while the wrist stands nearly still, read the wrist fovea at the previous frame's "
                             "anchor beside the first stage (two cores at once) and keep it only if this frame's "
                             "first stage agrees within 1 cm; false: always one after the other"),
+    "pipelined": (True, "two worker threads: the first network reads frame k+1 while frame k's fovea and fit run, "
+                        "so a CPU too slow for the camera's rate one frame at a time still keeps up (a frame's "
+                        "latency grows by the overlap on a fast CPU); false: one frame at a time"),
     "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
                            "least squares)"),
     "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
@@ -109,6 +115,19 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "publish_debug_image": (True, "publish ~/debug_image, the operator overlay (only drawn while subscribed)"),
     "publish_points": (True, "publish ~/points, the predicted cloud (only built while subscribed)"),
 }
+
+
+@dataclass
+class _Frame:
+    """One image on its way through the workers."""
+
+    msg: Image
+    arrival: float  # time.monotonic() at the image callback
+    rgb: np.ndarray
+    stamp: float  # header.stamp (s)
+    comparable: bool  # a usable stamp: compared with the encoders
+    decode_s: float
+    first: object = None  # pipelined: the estimator's first stage
 
 
 def default_file(*parts: str) -> tuple[str, str]:
@@ -161,7 +180,9 @@ class EstimatorNode(Node):
         self._frame_hook = frame_hook
         self._problems: dict[str, dict[str, _Problem]] = {}
         self._last_log: dict[str, float] = {}
-        self._pending = None
+        self._pending = None  # the newest image not taken yet: (msg, arrival)
+        self._pending_second = None  # pipelined: the newest first stage not finished yet
+        self._wake_second = threading.Condition(self._lock)
         self._running = True
         self._dirty = False  # something that may change a level happened since the last check
         self.counts = {"processed": 0, "dropped": 0, "lost": 0, "images_rejected": 0, "not_compared": 0,
@@ -210,8 +231,12 @@ class EstimatorNode(Node):
             period = 1.0
         self._diag_period = period
         self._timer = self.create_timer(min(0.1, period), self._on_timer)
-        self._worker = threading.Thread(target=self._work, name="armpose_estimator_worker", daemon=True)
-        self._worker.start()
+        self._workers = [threading.Thread(target=self._work, name="armpose_estimator_worker", daemon=True)]
+        if self.pipelined:
+            self._workers.append(threading.Thread(target=self._work_second, name="armpose_estimator_second",
+                                                  daemon=True))
+        for w in self._workers:
+            w.start()
         if self.setup_error:
             self.get_logger().error(f"not estimating: {self.setup_error}")
         else:
@@ -262,7 +287,8 @@ class EstimatorNode(Node):
                 self.model_path, note = (p["model_path"], "") if p["model_path"] else default_file(*DEFAULT_MODEL)
                 try:
                     estimator = Estimator.load(self.model_path, threads=int(p["onnx_threads"]),
-                                               overlap_fovea=bool(p["overlap_fovea"]),
+                                               # pipelined, the fovea already runs beside the next first stage
+                                               overlap_fovea=bool(p["overlap_fovea"]) and not p["pipelined"],
                                                fit_mode=str(p["fit_mode"]), joint_names=self.joint_names,
                                                robot_name=str(p["robot_name"]), camera=self.camera)
                 except ModelError as e:
@@ -289,6 +315,12 @@ class EstimatorNode(Node):
         except (RuntimeError, ValueError, TypeError) as e:
             self.setup_error = str(e)
             self.estimator = None
+
+    @property
+    def pipelined(self) -> bool:
+        """Two stages in two threads (parameter ``pipelined``, and an estimator that splits into stages)."""
+        return bool(self.params["pipelined"]) and all(
+            callable(getattr(self.estimator, f, None)) for f in ("first_stage", "second_stage"))
 
     @property
     def ready(self) -> bool:
@@ -352,6 +384,8 @@ class EstimatorNode(Node):
             self._problem("joint_states", p)
 
     def _work(self) -> None:
+        """The first worker: decode and estimate the newest image (pipelined: its first stage only, handed to the
+        second worker, which may still be finishing the frame before)."""
         while True:
             with self._wake:
                 while self._running and self._pending is None:
@@ -360,23 +394,42 @@ class EstimatorNode(Node):
                     return
                 msg, arrival = self._pending
                 self._pending = None
-            try:
-                self._process(msg, arrival)
-            except Exception as e:  # never let one frame kill the worker
-                self.counts["failed"] += 1
-                self._problem("processing", f"frame failed: {type(e).__name__}: {e}")
-                self.get_logger().debug(traceback.format_exc())
+            self._guarded(self._process, msg, arrival)
+
+    def _work_second(self) -> None:
+        """Pipelined: the second worker finishes the newest first stage (fovea, fit, compare, publish)."""
+        while True:
+            with self._wake_second:
+                while self._running and self._pending_second is None:
+                    self._wake_second.wait(0.5)
+                if not self._running:
+                    return
+                frame = self._pending_second
+                self._pending_second = None
+            self._guarded(self._finish, frame)
+
+    def _guarded(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception as e:  # never let one frame kill a worker
+            self._count("failed")
+            self._problem("processing", f"frame failed: {type(e).__name__}: {e}")
+            self.get_logger().debug(traceback.format_exc())
+
+    def _count(self, what: str) -> None:
+        with self._lock:  # two workers when pipelined
+            self.counts[what] += 1
 
     # --- one frame ----------------------------------------------------------------------
     def _process(self, msg: Image, arrival: float) -> None:
         if not self.ready:
-            self.counts["images_rejected"] += 1
+            self._count("images_rejected")
             return
         t0 = time.perf_counter()
         try:
             rgb = decode_msg(msg, expected_size=(self.camera.width, self.camera.height))
         except ImageDecodeError as e:
-            self.counts["images_rejected"] += 1
+            self._count("images_rejected")
             self._problem("image", f"image rejected: {e}")
             return
         t_decode = time.perf_counter() - t0
@@ -384,16 +437,36 @@ class EstimatorNode(Node):
         comparable = True
         if stamp == 0.0:
             comparable = False
-            self.counts["not_compared"] += 1
+            self._count("not_compared")
             self._problem("image_stamp", "image header.stamp is zero (not set by the camera driver): estimated, "
                                          "not compared with the encoders")
         elif self._last_processed_stamp is not None and stamp < self._last_processed_stamp:
             self._problem("image_stamp", f"image stamp went backwards by {self._last_processed_stamp - stamp:.3f} s "
                                          "(clock reset or replay?): fault timers restarted")
+        frame = _Frame(msg, arrival, rgb, stamp, comparable, t_decode)
+        if not self.pipelined:
+            self._finish(frame)
+            return
         try:
-            est = self.estimator.estimate(rgb, stamp=stamp)
+            frame.first = self.estimator.first_stage(rgb)
         except ValueError as e:
-            self.counts["failed"] += 1
+            self._count("failed")
+            self._problem("estimate", f"estimation failed: {e}")
+            return
+        with self._wake_second:
+            if self._pending_second is not None:  # the second stage is still busy with an older frame
+                self.counts["dropped"] += 1
+            self._pending_second = frame
+            self._wake_second.notify()
+
+    def _finish(self, frame: _Frame) -> None:
+        """The rest of a frame: (the second stage of) the estimate, publishing, the comparison with the encoders."""
+        msg, arrival, rgb, stamp, comparable = frame.msg, frame.arrival, frame.rgb, frame.stamp, frame.comparable
+        try:
+            est = self.estimator.estimate(rgb, stamp=stamp) if frame.first is None \
+                else self.estimator.second_stage(frame.first, stamp)
+        except ValueError as e:
+            self._count("failed")
             self._problem("estimate", f"estimation failed: {e}")
             return
         # the estimate does not depend on the encoders: publish it first
@@ -430,7 +503,7 @@ class EstimatorNode(Node):
             self._publish_debug(msg, rgb, est, enc)
             t_pub += time.perf_counter() - t2
         done = time.monotonic()
-        timings = {"decode": t_decode, **est.timings, "publish": t_pub}
+        timings = {"decode": frame.decode_s, **est.timings, "publish": t_pub}
         with self._lock:
             self.counts["processed"] += 1
             self._proc_rate.tick(done)
@@ -610,9 +683,11 @@ class EstimatorNode(Node):
         with self._wake:
             self._running = False
             self._wake.notify_all()
+            self._wake_second.notify_all()
         self._timer.cancel()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout=5.0)
+        for w in self._workers:
+            if w.is_alive() and threading.current_thread() is not w:
+                w.join(timeout=5.0)
         close = getattr(self.estimator, "close", None)  # the fovea's worker thread (overlap_fovea)
         if callable(close):
             close()
