@@ -389,8 +389,9 @@ def markdown(r: dict) -> str:
     if st:
         lines += [f"The machine itself, just before the run: a lone thread that only reads the clock (nothing "
                   f"else running) was stopped for more than 10 ms {st['over_10ms']} times in {st['seconds']:.0f} s, "
-                  f"more than 20 ms {st['over_20ms']} times, more than 40 ms {st['over_40ms']} times (longest "
-                  f"{st['max_ms']:.1f} ms). Pauses like these land on the pipeline too and decide the p99.", ""]
+                  f"more than 20 ms {st['over_20ms']} times, more than 40 ms {st['over_40ms']} times ("
+                  + (f"longest {st['max_ms']:.1f} ms" if st["max_ms"] > 0 else "none over 2 ms")
+                  + "). Pauses like these land on the pipeline too and decide the p99.", ""]
     lines += [
         "Reproduce: `python benchmarks/node_latency.py` (see its docstring).",
         "",
