@@ -10,8 +10,9 @@ dropped, one that was not processed yet); a worker thread estimates, so the exec
 free for joint states and timers and latency never piles up.  ``pipelined`` (default): two
 workers, the first network of the newest frame in one while the fovea and fit of the frame
 before run in the other, the newest first stage waiting (one slot, older ones dropped and
-counted), so both cores work on a CPU too slow for one frame per camera period.  Every failure of one input is
-caught, reported on the pipeline status and logged (throttled); the node goes on.
+counted), so both cores work on a CPU too slow for one frame per camera period.  Every
+failure of one input is caught, reported on the pipeline status and logged (throttled); the
+node goes on.
 """
 from __future__ import annotations
 
@@ -386,27 +387,24 @@ class EstimatorNode(Node):
     def _work(self) -> None:
         """The first worker: decode and estimate the newest image (pipelined: its first stage only, handed to the
         second worker, which may still be finishing the frame before)."""
-        while True:
-            with self._wake:
-                while self._running and self._pending is None:
-                    self._wake.wait(0.5)
-                if not self._running:
-                    return
-                msg, arrival = self._pending
-                self._pending = None
-            self._guarded(self._process, msg, arrival)
+        while (item := self._take(self._wake, "_pending")) is not None:
+            self._guarded(self._process, *item)
 
     def _work_second(self) -> None:
         """Pipelined: the second worker finishes the newest first stage (fovea, fit, compare, publish)."""
-        while True:
-            with self._wake_second:
-                while self._running and self._pending_second is None:
-                    self._wake_second.wait(0.5)
-                if not self._running:
-                    return
-                frame = self._pending_second
-                self._pending_second = None
+        while (frame := self._take(self._wake_second, "_pending_second")) is not None:
             self._guarded(self._finish, frame)
+
+    def _take(self, cond: threading.Condition, slot: str):
+        """Wait for the one-item ``slot`` and empty it; None once the node stops."""
+        with cond:
+            while self._running and getattr(self, slot) is None:
+                cond.wait(0.5)
+            if not self._running:
+                return None
+            item = getattr(self, slot)
+            setattr(self, slot, None)
+            return item
 
     def _guarded(self, fn, *args) -> None:
         try:
