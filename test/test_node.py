@@ -399,9 +399,10 @@ def test_pipelined_stages_overlap_in_two_threads_and_keep_frame_order(make_node,
     assert len(overlapping) >= 3, est.log
 
 
-def test_pipelined_drops_the_older_first_stage_and_reports_a_failed_one(make_node, robot_and_camera):
-    est = StagedLookupEstimator(*robot_and_camera, stage_s=0.02, fail_first_on={3})
-    est.delay = 0.15  # the second stage is the slow one: first stages pile up in its slot
+def test_pipelined_busy_second_stage_drops_images_not_first_stages_and_reports_a_failed_one(make_node,
+                                                                                         robot_and_camera):
+    est = StagedLookupEstimator(*robot_and_camera, stage_s=0.02, fail_first_on={2})
+    est.delay = 0.15  # the second stage is the slow one
     node, drv = make_node(estimator=est)
     t0 = 6000.0
     for k in range(8):
@@ -410,9 +411,16 @@ def test_pipelined_drops_the_older_first_stage_and_reports_a_failed_one(make_nod
         time.sleep(0.03)
     last = to_time(t0 + 0.21)
     assert drv.wait_until(lambda: any(e.header.stamp == last for e in drv.estimates), 5.0)
-    assert node.counts["dropped"] >= 2 and node.counts["failed"] == 1
-    assert node.counts["processed"] + node.counts["dropped"] + node.counts["failed"] <= 8
-    arr = drv.wait_diag(lambda a: "first stage refuses image 3" in values(status(a, "pipeline")).get(
+    c = node.counts  # the estimate is published before the frame is counted
+    assert drv.wait_until(lambda: c["processed"] + c["dropped"] + c["failed"] == 8, 2.0), c
+    assert c["dropped"] >= 2 and c["failed"] == 1
+    # every first stage started only after the second worker had taken the one before: none computed to wait
+    firsts = sorted((a, tag) for st, tag, a, _, _ in est.log if st == "first")
+    second_start = {tag: a for st, tag, a, _, _ in est.log if st == "second"}
+    assert len(firsts) == node.counts["processed"] >= 3
+    for (_, prev), (start, _) in zip(firsts[:-1], firsts[1:], strict=True):
+        assert start >= second_start[prev] - 0.005, est.log
+    arr = drv.wait_diag(lambda a: "first stage refuses image 2" in values(status(a, "pipeline")).get(
         "problem: estimate", ""))
     assert arr is not None and status(arr, "pipeline").level == WARN
 

@@ -9,8 +9,8 @@ Threading: the image callback only stores the newest image (replacing, and count
 dropped, one that was not processed yet); a worker thread estimates, so the executor stays
 free for joint states and timers and latency never piles up.  ``pipelined`` (default): two
 workers, the first network of the newest frame in one while the fovea and fit of the frame
-before run in the other, the newest first stage waiting (one slot, older ones dropped and
-counted), so both cores work on a CPU too slow for one frame per camera period.  Every
+before run in the other; the first takes the newest image once the second has taken the frame
+before it, so both cores work on a CPU too slow for one frame per camera period.  Every
 failure of one input is caught, reported on the pipeline status and logged (throttled); the
 node goes on.
 """
@@ -386,19 +386,25 @@ class EstimatorNode(Node):
 
     def _work(self) -> None:
         """The first worker: decode and estimate the newest image (pipelined: its first stage only, handed to the
-        second worker, which may still be finishing the frame before)."""
-        while (item := self._take(self._wake, "_pending")) is not None:
+        second worker, which may still be finishing the frame before).  Pipelined, it takes an image only once
+        the second worker has taken the last first stage: a first stage is never computed to wait or be dropped,
+        and the image it reads is the newest when the second worker can soon take it."""
+        pipelined = self.pipelined
+        while (item := self._take(self._wake, "_pending", lambda: not pipelined or self._pending_second is None)) \
+                is not None:
             self._guarded(self._process, *item)
 
     def _work_second(self) -> None:
         """Pipelined: the second worker finishes the newest first stage (fovea, fit, compare, publish)."""
         while (frame := self._take(self._wake_second, "_pending_second")) is not None:
+            with self._wake:
+                self._wake.notify()  # the first worker may take the next image
             self._guarded(self._finish, frame)
 
-    def _take(self, cond: threading.Condition, slot: str):
-        """Wait for the one-item ``slot`` and empty it; None once the node stops."""
+    def _take(self, cond: threading.Condition, slot: str, free=lambda: True):
+        """Wait for the one-item ``slot`` (and ``free()``) and empty it; None once the node stops."""
         with cond:
-            while self._running and getattr(self, slot) is None:
+            while self._running and (getattr(self, slot) is None or not free()):
                 cond.wait(0.5)
             if not self._running:
                 return None
@@ -452,7 +458,7 @@ class EstimatorNode(Node):
             self._problem("estimate", f"estimation failed: {e}")
             return
         with self._wake_second:
-            if self._pending_second is not None:  # the second stage is still busy with an older frame
+            if self._pending_second is not None:  # not while _work waits for the slot to empty; kept as a guard
                 self.counts["dropped"] += 1
             self._pending_second = frame
             self._wake_second.notify()
