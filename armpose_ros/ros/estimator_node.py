@@ -106,8 +106,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                             "anchor beside the first stage (two cores at once) and keep it only if this frame's "
                             "first stage agrees within 1 cm; false: always one after the other"),
     "pipelined": (True, "two worker threads: the first network reads frame k+1 while frame k's fovea and fit run, "
-                        "so a CPU too slow for the camera's rate one frame at a time still keeps up (a frame's "
-                        "latency grows by the overlap on a fast CPU); false: one frame at a time"),
+                        "so a CPU too slow for the camera's rate one frame at a time still keeps up; false: one "
+                        "frame at a time"),
     "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
                            "least squares)"),
     "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
@@ -208,6 +208,9 @@ class EstimatorNode(Node):
         self.model_path = ""
         self.model_name = ""
         self._setup(p, estimator)
+        # two stages in two threads: the parameter, and an estimator that splits into stages (test doubles may not)
+        self.pipelined = bool(p["pipelined"]) and all(
+            callable(getattr(self.estimator, f, None)) for f in ("first_stage", "second_stage"))
 
         rel = ReliabilityPolicy.BEST_EFFORT if str(p["image_reliability"]).lower() == "best_effort" \
             else ReliabilityPolicy.RELIABLE
@@ -318,12 +321,6 @@ class EstimatorNode(Node):
             self.estimator = None
 
     @property
-    def pipelined(self) -> bool:
-        """Two stages in two threads (parameter ``pipelined``, and an estimator that splits into stages)."""
-        return bool(self.params["pipelined"]) and all(
-            callable(getattr(self.estimator, f, None)) for f in ("first_stage", "second_stage"))
-
-    @property
     def ready(self) -> bool:
         return self.estimator is not None and not self.setup_error
 
@@ -389,9 +386,8 @@ class EstimatorNode(Node):
         second worker, which may still be finishing the frame before).  Pipelined, it takes an image only once
         the second worker has taken the last first stage: a first stage is never computed to wait or be dropped,
         and the image it reads is the newest when the second worker can soon take it."""
-        pipelined = self.pipelined
-        while (item := self._take(self._wake, "_pending", lambda: not pipelined or self._pending_second is None)) \
-                is not None:
+        while (item := self._take(self._wake, "_pending",
+                                  lambda: not self.pipelined or self._pending_second is None)) is not None:
             self._guarded(self._process, *item)
 
     def _work_second(self) -> None:
