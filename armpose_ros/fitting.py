@@ -97,6 +97,8 @@ from scipy.special import erf
 from .kinematics import RobotModel
 from .viewpoints import from_viewpoints
 
+_CURV_FLOOR = 0.3  # the LM refinement's curvature floor, a fraction of the Cauchy weight (PoseFitter._refine_lm)
+
 MODES = ("paper", "refine")
 DEFAULT_ANGLE_TOLERANCE = math.radians(2.0)
 
@@ -172,6 +174,8 @@ class PoseFitter:
       min_points: fewest usable points on the links a joint moves (else ValueError).
       refine_scale: Cauchy loss scale (m) of the refinement and of the confidence weights.
       refine_max_nfev, refine_tol: cap on the refinement's evaluations, its x/f/g tolerances.
+      refine_solver: 'lm' (hand-written Levenberg-Marquardt, default) or 'scipy' (least_squares, the
+        reference); the same cost, see :meth:`_refine`.
       sigma_floor: lower bound (m) of the residual scale used for the confidence.
       angle_tolerance: the confidence is P(|error| < angle_tolerance); a scalar or (dof,).
       sigma_scale: factor on ``sigma_q`` (scalar or (dof,), > 0): the calibration of the model that
@@ -191,7 +195,8 @@ class PoseFitter:
                  reestimate_sweeps: int = 1, final_sweeps: int = 6, max_iterations: int = 50, min_keep: int = 3,
                  min_points: int = 3, refine_scale: float = 0.02, refine_max_nfev: int = 20, refine_tol: float = 1e-6,
                  sigma_floor: float = 0.001, angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE, min_support: float = 5.0,
-                 allow_unobserved: bool = False, downstream: bool = True, residual_metric=None, sigma_scale=1.0):
+                 allow_unobserved: bool = False, downstream: bool = True, residual_metric=None, sigma_scale=1.0,
+                 refine_solver: str = "lm"):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if not 0.0 < drop_ratio <= 1.0:
@@ -215,6 +220,9 @@ class PoseFitter:
         self.refine_scale = float(refine_scale)
         self.refine_max_nfev = int(refine_max_nfev)
         self.refine_tol = float(refine_tol)
+        if refine_solver not in ("lm", "scipy"):
+            raise ValueError(f"refine_solver must be 'lm' or 'scipy', got {refine_solver!r}")
+        self.refine_solver = refine_solver
         self.sigma_floor = float(sigma_floor)
         self.angle_tolerance = np.broadcast_to(np.asarray(angle_tolerance, dtype=float), (model.dof,)).copy()
         try:
@@ -655,8 +663,19 @@ class PoseFitter:
         return q, kept, local, it
 
     def _refine(self, q, P, kept, obs):
-        """All angles at once: robust (Cauchy) least squares over the kept points, within the limits."""
+        """All angles at once: robust (Cauchy) least squares over the kept points, within the limits.
+
+        Returns (q, evaluations).  ``refine_solver='lm'`` (default) is a damped Gauss-Newton on the
+        Cauchy cost with IRLS weights; ``'scipy'`` is ``scipy.optimize.least_squares`` (trust-region
+        reflective) on the same cost, the reference the evaluation was first run with.  Both minimize
+        ``sum rho(r_i^2)`` from the same start; the hand-written loop exists because scipy's per-call
+        and per-iteration overhead was 4.6 ms of a 8 ms fit on 2 GHz cores, for about 6 evaluations.
+        """
         idx = np.flatnonzero(kept)
+        lo, hi = self._lower.copy(), self._upper.copy()
+        x0 = np.clip(q, lo, hi)
+        if self.refine_solver == "lm":
+            return self._refine_lm(x0, P[idx], idx, obs)
         target = P[idx].ravel()
         cache = {}
 
@@ -680,14 +699,73 @@ class PoseFitter:
                 J = np.einsum("ij,kjd->kid", A, J)
             return J.reshape(-1, self.dof)
 
-        lo, hi = self._lower.copy(), self._upper.copy()
-        x0 = np.clip(q, lo, hi)
         if not obs.all():  # unobserved joints stay where they are
             lo[~obs], hi[~obs] = x0[~obs] - 1e-9, x0[~obs] + 1e-9
         sol = least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", loss="cauchy",
                             f_scale=self.refine_scale, max_nfev=self.refine_max_nfev,
                             xtol=self.refine_tol, ftol=self.refine_tol, gtol=self.refine_tol)
         return sol.x, sol.nfev
+
+    def _refine_lm(self, x, target, idx, free):
+        """Levenberg-Marquardt on the Cauchy cost ``0.5 s^2 sum log(1 + r^2 / s^2)`` per coordinate.
+
+        Each iteration solves ``(J^T C J + lam diag) dx = -J^T W r`` with the Cauchy weights
+        ``W = 1 / (1 + z)``, ``z = r^2 / s^2``, and the curvature ``C = max((1 - z) W^2, 0.3 W)``, clips to the joint limits (a joint at a limit whose descent
+        points outwards is held there), and keeps the step only if the cost fell.  It stops as
+        scipy's does: relative cost change or step below ``refine_tol``, or ``refine_max_nfev``
+        evaluations.  Unobserved joints (``free`` False) are not moved.
+        """
+        s2 = self.refine_scale ** 2
+        A, dof, tol = self.metric, self.dof, self.refine_tol
+        lo, hi = self._lower, self._upper
+
+        def evaluate(x):
+            F = self.fk(x)
+            Pm = self._pose_s(F)
+            d = Pm[idx] - target
+            if A is not None:
+                d = d @ A.T
+            r = d.ravel()
+            return F, Pm, r, 0.5 * s2 * np.log1p(r * r / s2).sum()
+
+        F, Pm, r, cost = evaluate(x)
+        nfev, lam = 1, 1e-3
+        while nfev < self.refine_max_nfev:
+            J = self._jac_s(F, Pm)[idx]
+            if A is not None:
+                J = np.einsum("ij,kjd->kid", A, J)
+            J = J.reshape(-1, dof)
+            z = r * r / s2
+            w = 1.0 / (1.0 + z)
+            g = J.T @ (w * r)
+            act = free & ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
+            if not act.any() or np.max(np.abs(g[act])) <= tol * max(cost, 1e-300):
+                break
+            # Gauss-Newton curvature of the robust cost (Triggs' correction, as in scipy): rho' + 2 rho'' z for
+            # the inliers, floored at a fraction of the IRLS weight for the rest.  With scipy's near-zero floor, 7
+            # of 120 network clouds stopped at a higher cost than scipy's (up to 18 %); at 0.3 they reach its cost
+            h = np.maximum((1.0 - z) * w * w, _CURV_FLOOR * w)
+            H = (J[:, act].T * h) @ J[:, act]
+            D = np.maximum(np.diag(H), 1e-12)
+            accepted = False
+            while nfev < self.refine_max_nfev:
+                step = np.zeros(dof)
+                step[act] = np.linalg.solve(H + lam * np.diag(D), -g[act])
+                x_new = np.clip(x + step, lo, hi)
+                trial = evaluate(x_new)
+                nfev += 1
+                if trial[3] < cost:
+                    accepted = True
+                    break
+                lam *= 10.0
+            if not accepted:
+                break
+            dcost, dx = cost - trial[3], np.linalg.norm(x_new - x)
+            x, (F, Pm, r, cost) = x_new, trial
+            lam = max(lam * 0.1, 1e-9)
+            if dcost <= tol * cost or dx <= tol * (tol + np.linalg.norm(x)):
+                break
+        return x, nfev
 
     def _confidence_s(self, q, P, kept, obs):
         F = self.fk(q)

@@ -291,3 +291,66 @@ def test_depth_metric_resists_noise_along_the_camera_axis(kp, rng):
     # noise-free clouds are still recovered exactly
     P = m.pose_points(q[0], P0, lab)
     assert np.abs(weighted.fit(P).q - q[0]).max() < 1e-6
+
+
+@pytest.mark.parametrize("metric", [False, True])
+def test_lm_refinement_reaches_the_scipy_reference(kp, rng, metric):
+    """The hand-written refinement minimizes the same Cauchy cost as scipy's least_squares, from the same start."""
+    from armpose_ros.camera import CameraModel
+    from armpose_ros.fitting import camera_depth_metric
+    from armpose_ros.paths import data_file
+
+    _tool, m, P0, lab = kp
+    A = camera_depth_metric(CameraModel.from_yaml(data_file("config", "camera.yaml")).T_base_camera, 0.3) \
+        if metric else None
+    fits = {s: PoseFitter(m, P0, lab, mode="refine", residual_metric=A, refine_solver=s) for s in ("lm", "scipy")}
+    f = fits["lm"]
+    q = poses(m, 40, rng)
+    worse, diff = [], []
+    for qi in q:
+        P, _ = corrupt(m.pose_points(qi, P0, lab), rng)
+        ps = P[f._perm]
+        ms = np.ones(len(P), bool)
+        obs = f._require(ms)
+        q0, kept, _local, _it = f._drop_loop(f._estimate(ps, ms, np.zeros(6), obs, f.sweeps), ps, ms, np.zeros(6), obs)
+        idx = np.flatnonzero(kept)
+        cost = {}
+        out = {}
+        for s, fs in fits.items():
+            x, nfev = fs._refine(q0, ps, kept, obs)
+            assert 1 <= nfev <= fs.refine_max_nfev
+            assert np.all(x >= fs._lower) and np.all(x <= fs._upper)
+            d = fs._pose_s(fs.fk(x))[idx] - ps[idx]
+            r = (d if A is None else d @ A.T).ravel()
+            cost[s] = np.log1p(r * r / fs.refine_scale ** 2).sum()
+            out[s] = x
+        worse.append(cost["lm"] / cost["scipy"] - 1)
+        diff.append(np.abs(out["lm"] - out["scipy"]).max())
+    assert max(worse) < 1e-3, max(worse)  # never a worse optimum than the reference
+    assert np.median(diff) < 1e-3 * DEG * 10, np.median(diff)  # and the same angles (0.01 deg)
+    assert np.mean(np.array(diff) < 0.05 * DEG) >= 0.9, np.array(diff) / DEG
+
+
+def test_lm_refinement_holds_unobserved_joints_and_limits(kp, rng):
+    _tool, m, P0, lab = kp
+    f = PoseFitter(m, P0, lab, mode="refine")
+    qi = poses(m, 1, rng)[0]
+    P = m.pose_points(qi, P0, lab)[f._perm]
+    kept = np.ones(len(P), bool)
+    obs = np.array([True, True, True, True, False, False])
+    start = np.clip(qi + 0.05, f._lower, f._upper)
+    x, _ = f._refine(start, P, kept, obs)
+    np.testing.assert_array_equal(x[~obs], start[~obs])  # unobserved joints do not move
+    assert np.abs(wrap(x[:4] - qi[:4])).max() < 0.02  # the others find the pose
+    # a pose beyond a limit is fitted at the limit, not past it
+    q_out = m.upper.astype(float).copy() * 0.5
+    q_out[1] = m.upper[1] + 0.3
+    Pout = m.pose_points(q_out, P0, lab)[f._perm]
+    x, _ = f._refine(np.clip(q_out, f._lower, f._upper) - 0.05, Pout, kept, np.ones(6, bool))
+    assert x[1] == pytest.approx(m.upper[1])
+
+
+def test_refine_solver_is_checked(kp):
+    _tool, m, P0, lab = kp
+    with pytest.raises(ValueError, match="refine_solver"):
+        PoseFitter(m, P0, lab, refine_solver="newton")

@@ -59,6 +59,13 @@ def test_quick_evaluation_through_the_runtime_path(tmp_path):
     va = r["view_angle"]["bins"]  # every random image once per joint, in one viewing-direction bin
     assert [sum(b["count"][j] for b in va) for j in range(6)] == [24] * 6
     assert "## Error by viewing direction" in (tmp_path / "evaluation.md").read_text()
+    sv = r["refine_solver"]  # the same clouds through the reference solver: the default agrees with it
+    assert sv["solver"] == "lm" and sv["images"] == 24
+    assert max(sv["abs_diff_deg"]["p50"]) < 0.1, sv["abs_diff_deg"]
+    assert np.allclose(sv["default_fit"]["rmse_deg"], m["random_rmse_deg"])
+    assert "## Refinement solver" in (tmp_path / "evaluation.md").read_text()
+    t = r["onnx_vs_torch"]  # the network's time beside PyTorch eager, and the machine that measured it
+    assert t["onnxruntime_ms"]["p50"] > 0 and t["torch_eager_fp32_ms"]["p50"] > 0 and r["cpu"]
 
 
 def test_mismatched_model_files_fail_clearly(tmp_path):

@@ -282,15 +282,22 @@ def onnx_vs_torch_ms(runtime, ckpt: Path | None, n: int = 50) -> dict:
         runtime.run(x)
         t.append(time.perf_counter() - t0)
     res["onnxruntime_ms"] = timing_ms(t)
-    if ckpt is not None and Path(ckpt).is_file():
+    net_cfg = ((runtime.metadata.extra.get("training") or {}).get("net"))
+    if (ckpt is not None and Path(ckpt).is_file()) or net_cfg:
         import torch
 
         from .network import NetConfig, build_network
 
-        state = torch.load(ckpt, weights_only=False)
-        cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in state["cfg"].items()}
-        net = build_network(NetConfig(**{"head": "regression", **cfg}))  # v0 checkpoints predate `head`
-        net.load_state_dict(state["net"])
+        if ckpt is not None and Path(ckpt).is_file():
+            state = torch.load(ckpt, weights_only=False)
+            cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in state["cfg"].items()}
+            net = build_network(NetConfig(**{"head": "regression", **cfg}))  # v0 checkpoints predate `head`
+            net.load_state_dict(state["net"])
+            res["torch_weights"] = "checkpoint"
+        else:  # the checkpoint is not shipped: the same architecture (metadata), untrained; eager time is the same
+            torch.manual_seed(0)
+            net = build_network(NetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in net_cfg.items()}))
+            res["torch_weights"] = "same architecture (model metadata), untrained: the checkpoint is not shipped"
         net.eval()
         torch.set_num_threads(2)
         xt = torch.from_numpy(x)
@@ -324,7 +331,11 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
         sel = np.concatenate([np.flatnonzero(j_sweep == j)[::max(1, int(60 / sweep_step))] for j in range(6)])
         q_sweep, j_sweep = q_sweep[sel], j_sweep[sel]
     sweep = run_set(runtime, fitters, renderer, np.arange(len(q_sweep)) + 10_000_000, q_sweep, progress=progress)
-    rand = run_set(runtime, fitters, renderer, np.arange(n_random), None, progress=progress)
+    # the random set also through the refinement's reference solver (scipy), to show the default one agrees
+    reference = PoseFitter(md.robot, kp.P_initial, kp.labels, md.T_V, mode="refine", allow_unobserved=True,
+                           sigma_scale=md.sigma_scale("refine"), refine_solver="scipy")
+    rand = run_set(runtime, {**fitters, "refine_scipy": reference}, renderer, np.arange(n_random), None,
+                   progress=progress)
     renderer.close()
     # with and without the tool: the first images of the random set again, each other tool on the flange
     # (same seeds, so the same poses and scenes where the tool's pose checker allows them)
@@ -396,9 +407,11 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
         view_cosines(fitters["refine"], md.camera.T_base_camera, rand["q_true"]))}
     e_mon = monitor_errors(md.robot, rand["q"]["refine"], rand["q_true"])
     report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon, rand["confidence"]["refine"])}
+    report["refine_solver"] = solver_agreement(md.robot, rand, "refine", "refine_scipy", fitters["refine"].refine_solver)
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
     report["onnx_vs_torch"] = onnx_vs_torch_ms(runtime, torch_checkpoint)
     report["seconds"] = time.time() - t_start
+    report["cpu"] = cpu_description()
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "evaluation.json").write_text(json.dumps(report, indent=1))
     plot_fig9(sweep, j_sweep, out_dir / "fig9_sweep.png")
@@ -409,6 +422,29 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
                         **{f"rand_q_{m}": rand["q"][m] for m in MODES},
                         **{f"rand_confidence_{m}": rand["confidence"][m] for m in MODES})
     return report
+
+
+def cpu_description() -> str:
+    """The CPU model and core count, for the timings (the development machines have differed between sessions)."""
+    from benchmarks.machine import cpu_name  # run from the repository root, as the training commands are
+
+    return f"{cpu_name()}, {os.cpu_count()} cores"
+
+
+def solver_agreement(model, rand: dict, mode: str, reference: str, solver: str) -> dict:
+    """The same clouds fitted by the refinement's default solver and by its reference: angle differences and RMSE."""
+    d = angle_errors(rand["q"][mode], rand["q"][reference])
+    out = {"solver": solver, "reference": "scipy.optimize.least_squares (trf)", "images": int(len(d)),
+           "abs_diff_deg": {f"p{p}": np.percentile(d, p, axis=0).tolist() for p in (50, 90, 99)},
+           "abs_diff_max_deg": d.max(0).tolist(),
+           "fraction_within_0.1_deg": (d < 0.1).mean(0).tolist()}
+    for name, key in (("default_fit", mode), ("reference_fit", reference)):
+        e = angle_errors(rand["q"][key], rand["q_true"])
+        et = twin_resolved_errors(model, rand["q"][key], rand["q_true"])
+        out[name] = {"rmse_deg": np.sqrt(np.mean(e ** 2, 0)).tolist(),
+                     "rmse_twin_resolved_deg": np.sqrt(np.mean(et ** 2, 0)).tolist(),
+                     "fit_ms": timing_ms(rand["t"][f"fit_{key}"])}
+    return out
 
 
 def trained_shadow_prob(md) -> float | None:
@@ -570,11 +606,34 @@ def markdown(r: dict) -> str:
         lines += ["", "## Fault-monitor thresholds derived from this evaluation", "", th["rule"] + ":", "",
                   "| | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---:|---:|---:|---:|---:|---:|",
                   *threshold_rows(th)]
-    lines += ["", "## Time per frame (ms)", "", "| stage | p50 | p99 |", "|---|---:|---:|"]
+    sv = r.get("refine_solver")
+    if sv:
+        a, ref, b = sv["default_fit"], sv["reference"], sv["reference_fit"]
+        lines += ["", "## Refinement solver", "",
+                  f"The refinement runs the hand-written Levenberg-Marquardt (`refine_solver: {sv['solver']}`) on the "
+                  f"Cauchy cost; the {sv['images']} random images were also fitted by the reference, {ref}, from "
+                  "the same clouds:", "",
+                  "| | A1 | A2 | A3 | A4 | A5 | A6 |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for p, v in sv["abs_diff_deg"].items():
+            lines.append(f"| abs difference, {p} (deg) | " + " | ".join(_f(x, 3) for x in v) + " |")
+        lines.append("| abs difference, max (deg) | " + " | ".join(_f(x, 2) for x in sv["abs_diff_max_deg"]) + " |")
+        lines.append("| fraction within 0.1 deg | " + " | ".join(_f(x, 3) for x in sv["fraction_within_0.1_deg"])
+                     + " |")
+        for name, v in ((sv["solver"], a), ("scipy", b)):
+            lines.append(f"| RMSE, {name} (deg) | " + " | ".join(_f(x, 2) for x in v["rmse_deg"]) + " |")
+            lines.append(f"| RMSE twin resolved, {name} (deg) | "
+                         + " | ".join(_f(x, 2) for x in v["rmse_twin_resolved_deg"]) + " |")
+        lines += ["", f"Fit time per frame (estimator, optimizer, refinement, confidence): {sv['solver']} p50 "
+                  f"{a['fit_ms']['p50']:.2f} ms, scipy p50 {b['fit_ms']['p50']:.2f} ms."]
+    lines += ["", "## Time per frame (ms)", "", f"CPU: {r.get('cpu', 'not recorded')}.", "",
+              "| stage | p50 | p99 |", "|---|---:|---:|"]
     for k, v in r["timing_ms"].items():
         lines.append(f"| {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
     for k, v in r["onnx_vs_torch"].items():
-        lines.append(f"| network, batch 1: {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
+        if isinstance(v, dict):
+            lines.append(f"| network, batch 1: {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
+    if "torch_weights" in r["onnx_vs_torch"]:
+        lines += ["", f"PyTorch eager weights: {r['onnx_vs_torch']['torch_weights']}."]
     lines.append("")
     return "\n".join(lines)
 
