@@ -710,10 +710,11 @@ class PoseFitter:
         """Levenberg-Marquardt on the Cauchy cost ``0.5 s^2 sum log(1 + r^2 / s^2)`` per coordinate.
 
         Each iteration solves ``(J^T C J + lam diag) dx = -J^T W r`` with the Cauchy weights
-        ``W = 1 / (1 + z)``, ``z = r^2 / s^2``, and the curvature ``C = max((1 - z) W^2, 0.3 W)``, clips to the joint limits (a joint at a limit whose descent
-        points outwards is held there), and keeps the step only if the cost fell.  It stops as
-        scipy's does: relative cost change or step below ``refine_tol``, or ``refine_max_nfev``
-        evaluations.  Unobserved joints (``free`` False) are not moved.
+        ``W = 1 / (1 + z)``, ``z = r^2 / s^2``, and the curvature ``C = max((1 - z) W^2, 0.3 W)``,
+        clips to the joint limits (a joint at a limit whose descent points outwards is held there),
+        and keeps the step only if the cost fell.  It stops as scipy's does: relative cost change or
+        step below ``refine_tol``, or ``refine_max_nfev`` evaluations.  Unobserved joints (``free``
+        False) are not moved.
         """
         s2 = self.refine_scale ** 2
         A, dof, tol = self.metric, self.dof, self.refine_tol

@@ -407,7 +407,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
         view_cosines(fitters["refine"], md.camera.T_base_camera, rand["q_true"]))}
     e_mon = monitor_errors(md.robot, rand["q"]["refine"], rand["q_true"])
     report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon, rand["confidence"]["refine"])}
-    report["refine_solver"] = solver_agreement(md.robot, rand, "refine", "refine_scipy", fitters["refine"].refine_solver)
+    report["refine_solver"] = solver_agreement(md.robot, rand, "refine", "refine_scipy",
+                                               fitters["refine"].refine_solver)
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}
     report["onnx_vs_torch"] = onnx_vs_torch_ms(runtime, torch_checkpoint)
     report["seconds"] = time.time() - t_start
