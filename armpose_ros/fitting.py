@@ -323,24 +323,29 @@ class PoseFitter:
             ts.append(tn)
         return np.array(Rs).reshape(self.dof, 3, 3), np.array(ts)
 
-    def _pose_s(self, frames) -> np.ndarray:
-        """Posed keypoints in the internal (sorted) order."""
+    def _pose_s(self, frames, idx=None) -> np.ndarray:
+        """Posed keypoints in the internal (sorted) order; only those at ``idx`` if given."""
         R, t = frames
         g = self._ks + 1  # frame index per point, 0 = base
+        a = self._a
+        if idx is not None:
+            g, a = g[idx], a[idx]
         Rx = np.concatenate([np.eye(3)[None], R])
         tx = np.concatenate([np.zeros((1, 3)), t])
-        return np.einsum("mij,mj->mi", Rx[g], self._a) + tx[g]
+        return np.einsum("mij,mj->mi", Rx[g], a) + tx[g]
 
-    def _jac_s(self, frames, Pm) -> np.ndarray:
-        """d P_i / d q_j = w_j x (P_i - o_j) for points downstream of joint j: (m, 3, dof), sorted order."""
+    def _jac_s(self, frames, Pm, idx=None) -> np.ndarray:
+        """d P_i / d q_j = w_j x (P_i - o_j) for points downstream of joint j: (m, 3, dof), sorted order.
+
+        With ``idx``, ``Pm`` holds only those points and the rows are theirs."""
         R, t = frames
         w = np.einsum("jab,jb->ja", R, self.axes)  # joint axes in the base frame
         d = Pm[:, None, :] - t[None]  # (m, dof, 3)
-        J = np.empty((self.m, 3, self.dof))
+        J = np.empty((len(Pm), 3, self.dof))
         J[:, 0] = w[:, 1] * d[..., 2] - w[:, 2] * d[..., 1]
         J[:, 1] = w[:, 2] * d[..., 0] - w[:, 0] * d[..., 2]
         J[:, 2] = w[:, 0] * d[..., 1] - w[:, 1] * d[..., 0]
-        J *= self._down_s[:, None, :]
+        J *= (self._down_s if idx is None else self._down_s[idx])[:, None, :]
         return J
 
     def pose_points(self, q) -> np.ndarray:
@@ -722,8 +727,8 @@ class PoseFitter:
 
         def evaluate(x):
             F = self.fk(x)
-            Pm = self._pose_s(F)
-            d = Pm[idx] - target
+            Pm = self._pose_s(F, idx)  # the kept points only
+            d = Pm - target
             if A is not None:
                 d = d @ A.T
             r = d.ravel()
@@ -732,7 +737,7 @@ class PoseFitter:
         F, Pm, r, cost = evaluate(x)
         nfev, lam = 1, 1e-3
         while nfev < self.refine_max_nfev:
-            J = self._jac_s(F, Pm)[idx]
+            J = self._jac_s(F, Pm, idx)
             if A is not None:
                 J = np.einsum("ij,kjd->kid", A, J)
             J = J.reshape(-1, dof)
