@@ -281,7 +281,7 @@ def run(args) -> dict:
     if len(recs) < 10:
         sys.exit(f"only {len(recs)} frames were processed after the warm-up")
     stages = {}
-    for s in ("decode", "preprocess", "onnx", "fovea", "fit", "publish"):
+    for s in ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish"):
         v = np.array([r["timings"].get(s, np.nan) for r in recs]) * 1e3
         stages[s] = {"p50": pct(v, 50), "p99": pct(v, 99)}
     e2e = np.array([r["e2e"] for r in recs]) * 1e3
@@ -353,6 +353,9 @@ def markdown(r: dict) -> str:
         "| stage | p50 (ms) | p99 (ms) |",
         "|---|---:|---:|",
     ]
+    if "wait" in s:
+        w = s["wait"]
+        lines.append(f"| wait, arrival to the worker taking the image | {w['p50']:.2f} | {w['p99']:.2f} |")
     for k in ("decode", "preprocess", "onnx", "fovea"):
         lines.append(f"| {k} | {s[k]['p50']:.2f} | {s[k]['p99']:.2f} |")
     lines.append(f"| fit, total in the node | {s['fit']['p50']:.2f} | {s['fit']['p99']:.2f} |")

@@ -274,7 +274,7 @@ def test_tiny_onnx_model_end_to_end(make_node, tiny_model):
     assert status(arr, "pipeline").level == OK, status(arr, "pipeline").message
     assert pipe["model"] == "tiny"
     for key in ("image rate (Hz)", "joint_states rate (Hz)", "processing rate (Hz)", "latency p50 (ms)",
-                "frames dropped (busy)", "onnx p50 (ms)", "fit p50 (ms)"):
+                "frames dropped (busy)", "onnx p50 (ms)", "fit p50 (ms)", "wait p50 (ms)"):
         assert key in pipe
     a1 = values(status(arr, "joint_a1"))
     assert a1["warn threshold (deg)"] == f"{node.params['warn_threshold_deg'][0]:.3f}"

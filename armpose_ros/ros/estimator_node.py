@@ -46,7 +46,7 @@ NODE_NAME = "armpose_estimator"
 DEFAULT_MODEL = ("models", "kr6r900sixx.onnx")
 DEFAULT_CAMERA = ("config", "camera.yaml")
 JOINTS = ["joint_a1", "joint_a2", "joint_a3", "joint_a4", "joint_a5", "joint_a6"]
-STAGES = ("decode", "preprocess", "onnx", "fovea", "fit", "publish")
+STAGES = ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish")  # wait: arrival to a worker taking it
 LEVEL_BYTES = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN,
                Level.ERROR: DiagnosticStatus.ERROR, Level.STALE: DiagnosticStatus.STALE}
 
@@ -128,6 +128,7 @@ class _Frame:
     stamp: float  # header.stamp (s)
     comparable: bool  # a usable stamp: compared with the encoders
     decode_s: float
+    wait_s: float  # from the image's arrival to the first worker taking it
     first: object = None  # pipelined: the estimator's first stage
 
 
@@ -426,6 +427,7 @@ class EstimatorNode(Node):
             self._count("images_rejected")
             return
         t0 = time.perf_counter()
+        waited = time.monotonic() - arrival
         try:
             rgb = decode_msg(msg, expected_size=(self.camera.width, self.camera.height))
         except ImageDecodeError as e:
@@ -443,7 +445,7 @@ class EstimatorNode(Node):
         elif self._last_processed_stamp is not None and stamp < self._last_processed_stamp:
             self._problem("image_stamp", f"image stamp went backwards by {self._last_processed_stamp - stamp:.3f} s "
                                          "(clock reset or replay?): fault timers restarted")
-        frame = _Frame(msg, arrival, rgb, stamp, comparable, t_decode)
+        frame = _Frame(msg, arrival, rgb, stamp, comparable, t_decode, waited)
         if not self.pipelined:
             self._finish(frame)
             return
@@ -503,7 +505,7 @@ class EstimatorNode(Node):
             self._publish_debug(msg, rgb, est, enc)
             t_pub += time.perf_counter() - t2
         done = time.monotonic()
-        timings = {"decode": frame.decode_s, **est.timings, "publish": t_pub}
+        timings = {"wait": frame.wait_s, "decode": frame.decode_s, **est.timings, "publish": t_pub}
         with self._lock:
             self.counts["processed"] += 1
             self._proc_rate.tick(done)
