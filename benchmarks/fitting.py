@@ -45,6 +45,7 @@ sys.path.insert(0, str(ROOT))
 from armpose_ros.fitting import PoseFitter, corrupt  # noqa: E402
 
 MODES = {"paper": dict(mode="paper"), "refine": dict(mode="refine"),
+         "refine, scipy solver": dict(mode="refine", refine_solver="scipy"),  # the LM refinement's reference
          "paper, own-link only": dict(mode="paper", downstream=False)}
 
 
