@@ -672,11 +672,11 @@ class PoseFitter:
     def _refine(self, q, P, kept, obs):
         """All angles at once: robust (Cauchy) least squares over the kept points, within the limits.
 
-        Returns (q, evaluations).  ``refine_solver='lm'`` (default) is a damped Gauss-Newton on the
-        Cauchy cost with IRLS weights; ``'scipy'`` is ``scipy.optimize.least_squares`` (trust-region
-        reflective) on the same cost, the reference the evaluation was first run with.  Both minimize
-        ``sum rho(r_i^2)`` from the same start; the hand-written loop exists because scipy's per-call
-        and per-iteration overhead was 4.6 ms of a 8 ms fit on 2 GHz cores, for about 6 evaluations.
+        Returns (q, evaluations).  ``refine_solver='lm'`` (default) is :meth:`_refine_lm`; ``'scipy'``
+        is ``scipy.optimize.least_squares`` (trust-region reflective) on the same cost, the reference
+        the evaluation was first run with.  Both minimize ``sum rho(r_i^2)`` from the same start; the
+        hand-written loop exists because scipy's took 4.6 ms of an 8 ms fit on 2 GHz cores for about
+        6 evaluations, mostly its per-call and per-iteration overhead (the loop: 2.2 ms).
         """
         idx = np.flatnonzero(kept)
         lo, hi = self._lower.copy(), self._upper.copy()
