@@ -206,3 +206,29 @@ def test_coord_head_lifts_sharp_bins_to_their_3d_points():
     # and the loss is lowest at the truth
     lt = torch.log(t.clamp_min(1e-9))
     assert net.heatmap_loss((lt, lt), torch.stack([x, x], -1)) < net.heatmap_loss((lt, lt), torch.stack([x + 2, x], -1))
+
+
+def test_training_precision_follows_the_cpu(monkeypatch):
+    """bf16 autocast only where the CPU computes bf16 natively: emulated, it trained 9x slower than fp32."""
+    import torch
+
+    from training.train import PRECISIONS, TrainConfig, autocast, default_precision, native_bf16
+
+    assert native_bf16("flags\t\t: fpu sse avx2 fma\n") is False  # AMD EPYC Zen 1
+    assert native_bf16("flags\t\t: fpu avx512f avx512_bf16 amx_tile amx_bf16\n") is True  # Xeon with AMX
+    assert native_bf16("processor : 0\n") is False
+    monkeypatch.setenv("ARMPOSE_TRAIN_PRECISION", "fp32")
+    assert default_precision() == "fp32" and TrainConfig().precision == "fp32"
+    monkeypatch.setenv("ARMPOSE_TRAIN_PRECISION", "bf16")
+    assert TrainConfig().precision == "bf16"
+    x = torch.ones(2, 2)
+    with autocast("bf16"):
+        assert (x @ x).dtype == torch.bfloat16
+    with autocast("fp32"):
+        assert (x @ x).dtype == torch.float32
+    monkeypatch.setenv("ARMPOSE_TRAIN_PRECISION", "fp16")
+    with pytest.raises(ValueError, match="ARMPOSE_TRAIN_PRECISION"):
+        default_precision()
+    with pytest.raises(ValueError, match="precision"):
+        autocast("fp16")
+    assert set(PRECISIONS) == {"bf16", "fp32"}

@@ -125,8 +125,9 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
         f"{net.get('blocks')}, " + head_text(net),
         f"- `python -m training.pipeline` (seed {tr.get('seed', '?')}); AdamW, batch "
         f"{tr.get('train_config', {}).get('batch', '?')}, peak lr {tr.get('train_config', {}).get('lr', '?')}, warm-up "
-        f"+ cosine over a wall-time budget of {tr.get('train_config', {}).get('time_budget_min', '?')} min; bf16 "
-        "autocast, channels_last, 2 threads, CPU only.",
+        f"+ cosine over a wall-time budget of {tr.get('train_config', {}).get('time_budget_min', '?')} min; "
+        + ("fp32" if tr.get("train_config", {}).get("precision") == "fp32" else "bf16 autocast")  # older runs: bf16
+        + ", channels_last, 2 threads, CPU only.",
         f"- Training time: {tr.get('train_seconds', 0) / 60:.1f} min ({len(rows)} epochs)"
         + (f"; final validation mean point error {float(rows[-1]['val_error_mm']):.1f} mm." if rows else "."),
         *fovea_training(tr.get("fovea")),

@@ -2,7 +2,8 @@
 
 Fast on this machine: the whole dataset lives in memory as uint8, batches are
 augmented with torch ops in the training process, and the forward/backward pass
-runs in bfloat16 autocast (AMX) with channels_last.  Targets are ``P_ref`` at
+runs with channels_last, in bfloat16 autocast where the CPU computes bfloat16
+natively (AMX or AVX512-BF16; fp32 elsewhere, see :func:`default_precision`).  Targets are ``P_ref`` at
 the n viewpoints, computed once from the stored joint angles by kinematics.
 
     python -m training.train --data data/train --out runs/kr6 --epochs 20
@@ -14,7 +15,7 @@ import csv
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,43 @@ from .network import (
 
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
+PRECISIONS = ("bf16", "fp32")
+
+
+def native_bf16(cpuinfo: str | None = None) -> bool:
+    """Whether the CPU computes bfloat16 natively (``amx_bf16`` or ``avx512_bf16`` in /proc/cpuinfo's flags)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    flags = set()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[1].split())
+    return bool(flags & {"amx_bf16", "avx512_bf16"})
+
+
+def default_precision() -> str:
+    """bf16 autocast where the CPU has it natively, else fp32: on an Intel Xeon with AMX bf16 trained a small CNN
+    about 3x faster than fp32, while on an AMD EPYC (Zen 1, AVX2) autocast emulates bf16 and the shipped network
+    trained at 3 images/s against 28 in fp32.  ``ARMPOSE_TRAIN_PRECISION=bf16|fp32`` overrides."""
+    import os
+
+    forced = os.environ.get("ARMPOSE_TRAIN_PRECISION", "").strip().lower()
+    if forced:
+        if forced not in PRECISIONS:
+            raise ValueError(f"ARMPOSE_TRAIN_PRECISION must be one of {PRECISIONS}, got {forced!r}")
+        return forced
+    return "bf16" if native_bf16() else "fp32"
+
+
+def autocast(precision: str | None = None):
+    """The forward pass's autocast context for a training precision (a no-op for fp32; None: this CPU's default)."""
+    precision = default_precision() if precision is None else precision
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 @dataclass
@@ -59,6 +97,7 @@ class TrainConfig:
     # hard examples: each image's 3-D loss weighted by (its loss / the batch mean) ** hard_weight (detached,
     # normalized to mean 1); 0 = plain mean.  The joint errors are a heavy tail of whole links read wrong.
     hard_weight: float = 0.0
+    precision: str = field(default_factory=default_precision)  # bf16 autocast or fp32, see default_precision
 
 
 def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
@@ -107,9 +146,9 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
     return (x - m) / s
 
 
-def predict(net, x: torch.Tensor) -> torch.Tensor:
-    """Clouds in metres (float32) from a normalized batch, the network body in bf16 autocast."""
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+def predict(net, x: torch.Tensor, precision: str | None = None) -> torch.Tensor:
+    """Clouds in metres (float32) from a normalized batch, the network body in ``precision``."""
+    with autocast(precision):
         if isinstance(net, PerspectiveGenerator):
             return net.forward_normalized(x).float() * net.out_std + net.out_mean
         return net(x).float()
@@ -236,7 +275,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     run = Run.start(net, opt, cfg, out_dir, len(train_idx), resume, log)
     steps_per_epoch, best = run.steps_per_epoch, run.best
     log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val images; "
-        f"{steps_per_epoch} steps per epoch")
+        f"{steps_per_epoch} steps per epoch; {cfg.precision}")
     g, done = run.g, False
     for epoch in range(run.start_epoch, run.max_epochs):
         net.train()
@@ -252,12 +291,12 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
             frac = run.fraction()
             w_hm = cfg.heatmap_weight * max(0.0, 1.0 - frac)
             if uvt is not None and w_hm > 0 and hasattr(net, "forward_with_logits"):
-                with torch.autocast("cpu", dtype=torch.bfloat16):
+                with autocast(cfg.precision):
                     pred, logits = net.forward_with_logits(normalize(x))
                 ce = net.heatmap_loss(logits, uvt[b])
                 loss = point_loss(pred, y, cfg.hard_weight) + w_hm * ce
             else:
-                pred = predict(net, normalize(x))
+                pred = predict(net, normalize(x), cfg.precision)
                 loss = point_loss(pred, y, cfg.hard_weight)  # metres; L1 beyond 1 cm
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -272,7 +311,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
                 bar.set_postfix(loss=f"{running / (step + 1) * 1000:.1f}mm")
         dt = time.time() - t0
         n_steps = step + 1
-        val_mm = evaluate(net, imgs[val_idx], tgt[val_idx]) * 1000
+        val_mm = evaluate(net, imgs[val_idx], tgt[val_idx], precision=cfg.precision) * 1000
         row = {"epoch": epoch + 1, "train_loss_mm": running / n_steps * 1000, "val_error_mm": val_mm,
                "lr": opt.param_groups[0]["lr"], "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt,
                "elapsed_min": (time.time() - run.t_start) / 60}
@@ -329,12 +368,13 @@ class Schedule:
 
 
 @torch.no_grad()
-def evaluate(net, images: torch.Tensor, targets: torch.Tensor, batch: int = 256) -> float:
+def evaluate(net, images: torch.Tensor, targets: torch.Tensor, batch: int = 256,
+             precision: str | None = None) -> float:
     """Mean point distance (m) over a set."""
     net.eval()
     err, n = 0.0, 0
     for i in range(0, len(images), batch):
-        p = predict(net, normalize(to_input(images[i:i + batch])))
+        p = predict(net, normalize(to_input(images[i:i + batch])), precision)
         err += (p - targets[i:i + batch]).norm(dim=-1).mean((1, 2)).sum().item()
         n += len(p)
     return err / n

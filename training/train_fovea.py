@@ -29,6 +29,7 @@ from .train import (
     Run,
     TrainConfig,
     augment,
+    autocast,
     load_training_arrays,
     normalize,
     reexec_with_malloc_env,
@@ -88,11 +89,11 @@ def lift_torch(uvdz: torch.Tensor, R: torch.Tensor, z0: torch.Tensor, spec: Fove
 
 
 @torch.no_grad()
-def validate(net, imgs, tgt, R, z0, spec, batch: int = 256) -> dict:
+def validate(net, imgs, tgt, R, z0, spec, batch: int = 256, precision: str | None = None) -> dict:
     net.eval()
     e3, epx, edz, n = 0.0, 0.0, 0.0, 0
     for i in range(0, len(imgs), batch):
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast(precision):
             p = net(normalize(to_input(imgs[i:i + batch]))).float()
         t = tgt[i:i + batch]
         Xp = lift_torch(p, R[i:i + batch], z0[i:i + batch], spec)
@@ -136,7 +137,7 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
             if cfg.augment:
                 x = augment(x, g)
             y = tgt[b]
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast(cfg.precision):
                 pred, logits = net.forward_with_logits(normalize(x))
             ce = net.heatmap_loss(logits, y[..., :2])
             ld = F.smooth_l1_loss(pred[..., 2] * 100, y[..., 2] * 100, beta=0.5)  # cm
@@ -155,7 +156,7 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
                 bar.set_postfix(loss=f"{running / (step + 1):.3f}")
         dt = time.time() - t0
         n_steps = step + 1
-        val = validate(net, imgs[val_idx], tgt[val_idx], Rt[val_idx], zt[val_idx], spec)
+        val = validate(net, imgs[val_idx], tgt[val_idx], Rt[val_idx], zt[val_idx], spec, precision=cfg.precision)
         row = {"epoch": epoch + 1, "train_loss": running / n_steps, **val, "lr": opt.param_groups[0]["lr"],
                "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt, "elapsed_min": (time.time() - run.t_start) / 60}
         write_csv_row(run.csv_path, row, fresh=run.fresh_csv(epoch))
