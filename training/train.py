@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import time
@@ -39,13 +40,19 @@ STD = (0.229, 0.224, 0.225)
 PRECISIONS = ("bf16", "fp32")
 
 
+@functools.cache
+def _cpuinfo() -> str:
+    """/proc/cpuinfo, read once a process (the CPU does not change under it); empty where there is none."""
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
 def native_bf16(cpuinfo: str | None = None) -> bool:
     """Whether the CPU computes bfloat16 natively (``amx_bf16`` or ``avx512_bf16`` in /proc/cpuinfo's flags)."""
     if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return False
+        cpuinfo = _cpuinfo()
     flags = set()
     for line in cpuinfo.splitlines():
         if line.startswith("flags"):
