@@ -2,6 +2,7 @@
 from dataclasses import replace
 
 import numpy as np
+import onnx
 import pytest
 import torch
 
@@ -12,7 +13,8 @@ from armpose_ros.paths import data_file
 from armpose_ros.preprocess import crop_camera, workspace_crop
 from armpose_ros.viewpoints import default_viewpoints, stack_T_V
 from training.export import build_metadata, export_onnx
-from training.network import LiftGeometry, NetConfig, PerspectiveGenerator, build_network
+from training.graph_rewrite import REWRITES_KEY
+from training.network import CoordPerspectiveGenerator, LiftGeometry, NetConfig, PerspectiveGenerator, build_network
 
 
 @pytest.fixture(scope="module", params=["heatmap", "coord", "regression"])
@@ -52,6 +54,9 @@ def test_torch_and_onnxruntime_agree(exported):
     out = rt.run(x)
     assert out.shape == ref.shape == (8,) + rt.metadata.output_shape
     assert np.abs(out - ref).max() < 1e-4  # metres
+    if isinstance(net, CoordPerspectiveGenerator):  # the export's exact graph rewrites ran (and kept the outputs)
+        rewrites = {p.key: p.value for p in onnx.load(path).metadata_props}[REWRITES_KEY]
+        assert "matvec" in rewrites and "fold_keypoint_maps" in rewrites
 
 
 def test_metadata_matches_network(exported):

@@ -28,6 +28,20 @@ def test_shipped_model_files():
     assert rt.run(np.zeros((2, 3, md.input.height, md.input.width), np.float32)).shape == (2,) + md.output_shape
 
 
+def test_shipped_graphs_carry_the_exact_rewrites():
+    """Both shipped graphs were rewritten (``python -m training.graph_rewrite``) and nothing is left to do."""
+    import onnx
+
+    from training.graph_rewrite import REWRITES_KEY, rewrite
+
+    md = ModelMetadata.load(MODEL.with_suffix(".json"))
+    for path, expect in ((MODEL, ("matvec", "fold_keypoint_maps")), (MODEL.parent / md.fovea.file, ("matvec",))):
+        model = onnx.load(path)
+        record = {p.key: p.value for p in model.metadata_props}.get(REWRITES_KEY, "")
+        assert all(f"{r}: " in record for r in expect), (path.name, record)
+        assert rewrite(model)[1] == {}, path.name
+
+
 def test_quick_evaluation_through_the_runtime_path(tmp_path):
     """A few fresh renders (never seen in training) through crop, ONNX and fitting: joints 1-3 roughly right.
 

@@ -12,6 +12,8 @@ from armpose_ros.metadata import InputSpec, Keypoints, ModelMetadata
 from armpose_ros.tool import Tool
 from armpose_ros.viewpoints import Viewpoint
 
+from .graph_rewrite import optimize_file
+
 
 def build_metadata(name: str, desc, tool: Tool, viewpoints: list[Viewpoint], camera: CameraModel,
                    input_spec: InputSpec, P_initial: np.ndarray, labels: np.ndarray,
@@ -21,7 +23,8 @@ def build_metadata(name: str, desc, tool: Tool, viewpoints: list[Viewpoint], cam
 
 
 def export_onnx(net, metadata: ModelMetadata, out_dir, opset: int = 17) -> Path:
-    """Write ``<name>.onnx`` and ``<name>.json``; returns the ONNX path.  Batch size is dynamic."""
+    """Write ``<name>.onnx`` and ``<name>.json``; returns the ONNX path.  Batch size is dynamic; the graph gets
+    the exact rewrites of :mod:`training.graph_rewrite`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = metadata.input
@@ -34,6 +37,7 @@ def export_onnx(net, metadata: ModelMetadata, out_dir, opset: int = 17) -> Path:
     torch.onnx.export(net, (x,), str(path), input_names=[metadata.input_name], output_names=[metadata.output_name],
                       dynamic_axes={metadata.input_name: {0: "batch"}, metadata.output_name: {0: "batch"}},
                       opset_version=opset, dynamo=False)
+    optimize_file(path)
     metadata.onnx_file = path.name
     metadata.save(path.with_suffix(".json"))
     return path
@@ -59,5 +63,6 @@ def export_fovea(net, metadata: ModelMetadata, spec, keypoint_index, out_dir, op
     torch.onnx.export(net, (x,), str(path), input_names=[fovea.input_name], output_names=[fovea.output_name],
                       dynamic_axes={fovea.input_name: {0: "batch"}, fovea.output_name: {0: "batch"}},
                       opset_version=opset, dynamo=False)
+    optimize_file(path)
     metadata.save(out_dir / f"{metadata.name}.json")
     return path
