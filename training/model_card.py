@@ -66,6 +66,25 @@ def fovea_training(fv: dict | None) -> list[str]:
             f"{fv.get('train_seconds', 0) / 60:.1f} min (budget {tc.get('time_budget_min')} min)."]
 
 
+def rewrite_lines(model: Path, md: ModelMetadata) -> list[str]:
+    """The exact graph rewrites (``training.graph_rewrite``) each ONNX file records."""
+    import onnx
+
+    from .graph_rewrite import REWRITES_KEY
+
+    files = [model] + ([model.parent / md.fovea.file] if md.fovea is not None else [])
+    done = []
+    for f in files:
+        if f.is_file():
+            props = {p.key: p.value for p in onnx.load(str(f), load_external_data=False).metadata_props}
+            if REWRITES_KEY in props:
+                done.append(f"`{f.name}`: {props[REWRITES_KEY]}")
+    if not done:
+        return []
+    return ["- Exact graph rewrites after the export (`training.graph_rewrite`: the same weights and outputs, "
+            "checked by running both graphs; onnxruntime runs them faster): " + "; ".join(done) + "."]
+
+
 def onnx_weights(model: Path) -> int:
     """Weights stored in the ONNX graph (batch norm folded; includes the small fixed geometry tensors)."""
     import numpy as np
@@ -106,7 +125,7 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
         f"(N x 3 x {md.input.height} x {md.input.width}, RGB, normalized), output `{md.output_name}`.",
         f"- `{model.with_suffix('.json').name}`: kinematics, tool `{md.tool.name}`, viewpoints, camera, the input "
         f"crop {list(md.input.crop)} of the camera image, normalization, {len(md.keypoints)} keypoints.",
-        *fovea_files(model, md), "",
+        *fovea_files(model, md), *rewrite_lines(model, md), "",
         "## Data", "",
         f"- {tr.get('images', '?')} synthetic images rendered with MuJoCo (EGL, llvmpipe) from the real KR6 visual "
         f"meshes of `rtb-data`, tool `{md.tool.name}`, at {md.input.width}x{md.input.height} through the workspace "
