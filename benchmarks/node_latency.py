@@ -243,7 +243,7 @@ def run(args) -> dict:
     rclpy.init()
     params = [Parameter("model_path", value=str(args.model)), Parameter("onnx_threads", value=args.threads),
               Parameter("overlap_fovea", value=args.overlap_fovea == "on"),
-              Parameter("pipelined", value=args.pipelined == "on"),
+              Parameter("scheduling", value=args.scheduling),
               Parameter("fit_mode", value=args.fit_mode), Parameter("image_reliability", value=args.reliability)]
     node = EstimatorNode(frame_hook=hook, parameter_overrides=params)
     if not node.ready:
@@ -267,6 +267,7 @@ def run(args) -> dict:
     duration = time.monotonic() - t_start
     time.sleep(0.5)
     counts = dict(node.counts)
+    switches = node.scheduler.switches
     model_name = node.model_name
     ex.shutdown()
     th.join(timeout=5)
@@ -312,8 +313,10 @@ def run(args) -> dict:
                      "fit_mode": args.fit_mode, "image": "640x480 rgb8", "image_qos": args.reliability,
                      "dds_profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"),
                      "images": args.images, "debug_subscriber": args.debug_subscriber,
-                     "overlap_fovea": args.overlap_fovea == "on" and args.pipelined != "on",
-                     "pipelined": args.pipelined == "on"},
+                     "overlap_fovea": args.overlap_fovea == "on" and args.scheduling != "pipelined",
+                     "scheduling": args.scheduling},
+        "scheduling": {"mode": args.scheduling, "switches": switches,
+                       "pipelined_frames": int(sum(bool(r.get("pipelined")) for r in recs)), "frames": len(recs)},
         "stages_ms": stages,
         "fovea_overlapped_frames": int(sum(bool(r.get("fovea_overlapped")) for r in recs)),
         "fit_split_ms": split,
@@ -345,7 +348,8 @@ def markdown(r: dict) -> str:
         f"{'' if r['model']['shipped'] else ', NOT the shipped model'}),"
         f" {r['settings']['frames']} frames of {r['settings']['image']} at {r['settings']['rate_hz']} Hz"
         f" ({r['settings']['images']}), onnxruntime threads {r['settings']['threads']}"
-        f"{', pipelined (two workers)' if r['settings'].get('pipelined') else ', one frame at a time'}"
+        f", scheduling `{r['scheduling']['mode']}` ({r['scheduling']['pipelined_frames']} of"
+        f" {r['scheduling']['frames']} frames pipelined, {r['scheduling']['switches']} switches)"
         f"{', fovea overlapped' if r['settings'].get('overlap_fovea') else ''}, fit mode"
         f" `{r['settings']['fit_mode']}`; {r['machine']['cpus']} CPUs ({r['machine'].get('cpu', 'cpu not recorded')}),"
         f" {r['machine']['platform']}; {r['date']}.",
@@ -416,8 +420,8 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=int(PARAMETERS["onnx_threads"][0]),
                     help="onnxruntime intra-op threads (default: the node's)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
-    ap.add_argument("--pipelined", choices=["on", "off"], default="on" if PARAMETERS["pipelined"][0] else "off",
-                    help="the node's pipelined parameter (default: the node's)")
+    ap.add_argument("--scheduling", choices=["auto", "sequential", "pipelined"], default=PARAMETERS["scheduling"][0],
+                    help="the node's scheduling parameter (default: the node's)")
     ap.add_argument("--overlap-fovea", choices=["on", "off"],
                     default="on" if PARAMETERS["overlap_fovea"][0] else "off",
                     help="the node's overlap_fovea parameter (default: the node's)")

@@ -63,16 +63,20 @@ armpose_estimator:
 
     # Runtime.
     # onnxruntime intra-op threads; they do not busy-wait between frames (benchmarks/node_latency.py,
-    # shipped model: end-to-end p50 19 ms with 2 threads, 22 ms with 1; 48 ms with 2 spinning threads).
+    # shipped model, on the Xeon of the first sessions: end-to-end p50 19 ms with 2 threads, 22 ms with 1;
+    # 48 ms with 2 spinning threads).
     onnx_threads: 2
     # While the wrist stands nearly still, the wrist fovea is read at the previous frame's anchor beside
     # the first stage and kept when this frame's first stage agrees within 1 cm; otherwise, and with false,
     # the two run one after the other (rendered 30 Hz sequences: half the frames, 1.5-2 ms less a frame).
     overlap_fovea: true
-    # Two worker threads: the first network reads the newest frame while the fovea and the fit of the frame
-    # before run (overlap_fovea is then moot). On a CPU too slow for one frame per camera period this keeps
-    # up with the camera instead of dropping frames; false: one frame at a time (see README, "Latency").
-    pipelined: true
+    # auto | sequential | pipelined. sequential: one frame at a time, the lowest latency while a frame's
+    # work fits in the camera period. pipelined: two worker threads, the first network reads the newest
+    # frame while the fovea and the fit of the frame before run (overlap_fovea is then moot); it keeps up
+    # with a camera faster than one frame at a time can. auto: one frame at a time, pipelined while images
+    # are being dropped (more than 2 of the last 30), one frame at a time tried again after 5 s pipelined,
+    # then after twice as long each time the try drops again (see README, "Latency").
+    scheduling: auto
     fit_mode: refine                    # paper | refine
     # reliable | best_effort. A reliable subscription needs a reliable publisher (image_transport's
     # default); best_effort matches any publisher, but Fast DDS with its default configuration loses

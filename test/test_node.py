@@ -379,8 +379,8 @@ def _tagged_image(drv, tag):
 
 def test_pipelined_stages_overlap_in_two_threads_and_keep_frame_order(make_node, robot_and_camera):
     est = StagedLookupEstimator(*robot_and_camera, stage_s=0.05)
-    node, drv = make_node(estimator=est)
-    assert node.pipelined and len(node._workers) == 2
+    node, drv = make_node({"scheduling": "pipelined"}, estimator=est)
+    assert node.scheduler.mode == "pipelined" and len(node._workers) == 2
     t0 = 5000.0
     for k in range(6):  # one frame every 60 ms: each stage (50 ms) keeps up, the two together (100 ms) would not
         drv.send_joints(t0 + 0.06 * k, np.zeros(6))
@@ -403,7 +403,7 @@ def test_pipelined_busy_second_stage_drops_images_not_first_stages_and_reports_a
                                                                                          robot_and_camera):
     est = StagedLookupEstimator(*robot_and_camera, stage_s=0.02, fail_first_on={2})
     est.delay = 0.15  # the second stage is the slow one
-    node, drv = make_node(estimator=est)
+    node, drv = make_node({"scheduling": "pipelined"}, estimator=est)
     t0 = 6000.0
     for k in range(8):
         drv.send_joints(t0 + 0.03 * k, np.zeros(6))
@@ -425,12 +425,83 @@ def test_pipelined_busy_second_stage_drops_images_not_first_stages_and_reports_a
     assert arr is not None and status(arr, "pipeline").level == WARN
 
 
-def test_pipelined_false_runs_one_frame_at_a_time(make_node, robot_and_camera):
+def test_sequential_runs_one_frame_at_a_time(make_node, robot_and_camera):
     est = StagedLookupEstimator(*robot_and_camera, stage_s=0.0)
-    node, drv = make_node({"pipelined": False}, estimator=est)
-    assert not node.pipelined and len(node._workers) == 1
+    node, drv = make_node({"scheduling": "sequential"}, estimator=est)
+    assert node.scheduler.mode == "sequential" and len(node._workers) == 1
     assert drv.frame(7000.0, np.zeros(6)) is not None
     assert est.log == []  # estimate() in one call, not the stages
+    assert values(status(drv.wait_diag(lambda a: True), "pipeline"))["scheduling"] == "sequential: one frame at a time"
+
+
+class WholeFrameLookupEstimator(StagedLookupEstimator):
+    """The staged double whose one-call estimate() takes both stages' time, as the real estimator's does."""
+
+    def estimate(self, image_rgb, stamp=None):
+        t0 = time.monotonic()
+        time.sleep(2 * self.stage_s)
+        est = LookupEstimator.estimate(self, image_rgb, stamp)
+        self._record("whole", float(image_rgb[0, 0, 0]), t0)
+        return est
+
+    def second_stage(self, first, stamp=None):
+        t0 = time.monotonic()
+        time.sleep(self.stage_s)
+        est = LookupEstimator.estimate(self, first, stamp)
+        self._record("second", float(first[0, 0, 0]), t0)
+        return est
+
+
+def test_auto_scheduling_pipelines_while_images_are_dropped_and_goes_back(make_node, robot_and_camera):
+    from armpose_ros.scheduling import Scheduler, SchedulerConfig
+
+    est = WholeFrameLookupEstimator(*robot_and_camera, stage_s=0.04)
+    node, drv = make_node({"scheduling": "auto"}, estimator=est)
+    assert node.scheduler.mode == "auto" and len(node._workers) == 2
+    node.scheduler = Scheduler("auto", SchedulerConfig(window=10, max_drops=2, retry_s=1.5))
+    t0, tag = 8000.0, 0
+
+    def send(n, period):
+        nonlocal t0, tag
+        for _ in range(n):
+            tag += 1
+            drv.send_joints(t0, np.zeros(6))
+            drv.send_image(t0, data=_tagged_image(drv, tag), wait=False)
+            t0 += period
+            time.sleep(period)
+
+    # one image every 50 ms: a frame at a time (80 ms) drops images, pipelined (40 + 40 ms) keeps up
+    send(24, 0.05)
+    assert node.scheduler.pipelined and node.scheduler.switches == 1
+    piped = [t for st, t, *_ in est.log if st == "second"]
+    assert len(piped) >= 10  # most of the frames after the switch
+    # then one every 120 ms: after retry_s pipelined, one frame at a time again, and it stays
+    send(14, 0.12)
+    assert drv.wait_until(lambda: node.counts["processed"] + node.counts["dropped"] == tag, 2.0), node.counts
+    assert not node.scheduler.pipelined and node.scheduler.switches == 2
+    last = [(st, t) for st, t, *_ in est.log][-4:]
+    assert all(st == "whole" for st, _ in last), last
+    stamps = [e.header.stamp.sec + 1e-9 * e.header.stamp.nanosec for e in drv.estimates]
+    assert stamps == sorted(stamps)  # frames finished in order across both switches
+    tags = [t for st, t, *_ in est.log if st in ("whole", "second")]
+    assert tags == sorted(tags) and len(tags) == node.counts["processed"]
+    arr = drv.wait_diag(lambda a: "2 switches" in values(status(a, "pipeline"))["scheduling"])
+    assert values(status(arr, "pipeline"))["scheduling"] == "auto: one frame at a time now, 2 switches"
+
+
+def test_an_unknown_parameter_is_reported_not_ignored_silently(make_node):
+    node, drv = make_node({"pipelined": True})  # the old name of scheduling
+    assert drv.frame(9000.0, np.zeros(6)) is not None  # it runs (with images, the status is not STALE)
+    arr = drv.wait_diag(pipeline_has("unknown parameter pipelined ignored", WARN))
+    assert arr is not None
+
+
+def test_an_unknown_scheduling_is_reported_and_auto_used(make_node, robot_and_camera):
+    node, drv = make_node({"scheduling": "fastest"}, estimator=StagedLookupEstimator(*robot_and_camera))
+    assert node.scheduler.mode == "auto"
+    assert drv.frame(9100.0, np.zeros(6)) is not None
+    arr = drv.wait_diag(pipeline_has("scheduling 'fastest' is not one of auto, sequential, pipelined", WARN))
+    assert arr is not None
 
 
 # --- bad input: a diagnostic each, and the node goes on --------------------------------------

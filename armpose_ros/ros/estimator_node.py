@@ -7,10 +7,12 @@ predicted cloud, PointCloud2 in the base frame).  See the README's "Estimator no
 
 Threading: the image callback only stores the newest image (replacing, and counting as
 dropped, one that was not processed yet); a worker thread estimates, so the executor stays
-free for joint states and timers and latency never piles up.  ``pipelined`` (default): two
-workers, the first network of the newest frame in one while the fovea and fit of the frame
-before run in the other; the first takes the newest image once the second has taken the frame
-before it, so both cores work on a CPU too slow for one frame per camera period.  Every
+free for joint states and timers and latency never piles up.  Pipelined: two workers, the
+first network of the newest frame in one while the fovea and fit of the frame before run in the
+other; the first takes the newest image once the second has taken the frame before it, so both
+cores work on a CPU too slow for one frame per camera period.  ``scheduling: auto`` (default)
+runs one frame at a time, the lower latency, and pipelines while images are being dropped
+(:mod:`armpose_ros.scheduling`).  Every
 failure of one input is caught, reported on the pipeline status and logged (throttled); the
 node goes on.
 """
@@ -40,6 +42,8 @@ from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
 from ..monitor import COVERAGE_WINDOW_S, FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window, step_fields
 from ..paths import SOURCE_ROOT, data_file, share_dir
+from ..scheduling import MODES as SCHEDULING_MODES
+from ..scheduling import Scheduler
 from ..sync import EncoderBuffer
 
 NODE_NAME = "armpose_estimator"
@@ -105,9 +109,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "overlap_fovea": (True, "while the wrist stands nearly still, read the wrist fovea at the previous frame's "
                             "anchor beside the first stage (two cores at once) and keep it only if this frame's "
                             "first stage agrees within 1 cm; false: always one after the other"),
-    "pipelined": (True, "two worker threads: the first network reads frame k+1 while frame k's fovea and fit run, "
-                        "so a CPU too slow for the camera's rate one frame at a time still keeps up; false: one "
-                        "frame at a time"),
+    "scheduling": ("auto", "'sequential': one frame at a time (the lowest latency while a frame's work fits in the "
+                           "camera period); 'pipelined': two worker threads, the first network reads frame k+1 "
+                           "while frame k's fovea and fit run (keeps up with a faster camera); 'auto': one frame "
+                           "at a time, pipelined while images are being dropped"),
     "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
                            "least squares)"),
     "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
@@ -129,6 +134,7 @@ class _Frame:
     comparable: bool  # a usable stamp: compared with the encoders
     decode_s: float
     wait_s: float  # from the image's arrival to the first worker taking it
+    pipelined: bool = False  # its fovea and fit go to the second worker
     first: object = None  # pipelined: the estimator's first stage
 
 
@@ -184,6 +190,8 @@ class EstimatorNode(Node):
         self._last_log: dict[str, float] = {}
         self._pending = None  # the newest image not taken yet: (msg, arrival)
         self._pending_second = None  # pipelined: the newest first stage not finished yet
+        self._second_busy = False  # the second worker is finishing a frame
+        self._pipelining = False  # the first worker's choice for the image it took last
         self._wake_second = threading.Condition(self._lock)
         self._running = True
         self._dirty = False  # something that may change a level happened since the last check
@@ -210,8 +218,8 @@ class EstimatorNode(Node):
         self.model_name = ""
         self._setup(p, estimator)
         # two stages in two threads: the parameter, and an estimator that splits into stages (test doubles may not)
-        self.pipelined = bool(p["pipelined"]) and all(
-            callable(getattr(self.estimator, f, None)) for f in ("first_stage", "second_stage"))
+        splits = all(callable(getattr(self.estimator, f, None)) for f in ("first_stage", "second_stage"))
+        self.scheduler = Scheduler(self._scheduling_mode(p) if splits else "sequential")
 
         rel = ReliabilityPolicy.BEST_EFFORT if str(p["image_reliability"]).lower() == "best_effort" \
             else ReliabilityPolicy.RELIABLE
@@ -237,7 +245,7 @@ class EstimatorNode(Node):
         self._diag_period = period
         self._timer = self.create_timer(min(0.1, period), self._on_timer)
         self._workers = [threading.Thread(target=self._work, name="armpose_estimator_worker", daemon=True)]
-        if self.pipelined:
+        if self.scheduler.mode != "sequential":
             self._workers.append(threading.Thread(target=self._work_second, name="armpose_estimator_second",
                                                   daemon=True))
         for w in self._workers:
@@ -254,6 +262,13 @@ class EstimatorNode(Node):
         out = {}
         for name, (default, description) in PARAMETERS.items():
             out[name] = self._declare(name, default, description)
+        # a params file or override naming a parameter this node does not have (a typo, or one renamed such as
+        # 'pipelined' -> 'scheduling') would be ignored without a word; rclpy keeps them in _parameter_overrides
+        given = set(getattr(self, "_parameter_overrides", {})) - set(getattr(self, "_parameters", {}))
+        unknown = sorted(n for n in given if not n.startswith("qos_overrides."))
+        if unknown:
+            self._problem("parameters", f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
+                                        "ignored: this node does not declare it (ros2 param list shows those it does)")
         return out
 
     def _declare(self, name, default, description):
@@ -280,6 +295,14 @@ class EstimatorNode(Node):
                                         f"(expected {type(default).__name__}); using {default!r}")
             return default
 
+    def _scheduling_mode(self, p: dict) -> str:
+        mode = str(p["scheduling"]).lower()
+        if mode not in SCHEDULING_MODES:
+            self._problem("parameters", f"scheduling '{p['scheduling']}' is not one of {', '.join(SCHEDULING_MODES)}; "
+                                        "using auto")
+            return "auto"
+        return mode
+
     def _setup(self, p: dict, estimator) -> None:
         """Camera, model, monitor and encoder buffer; on failure the node runs and reports ERROR."""
         try:
@@ -293,7 +316,8 @@ class EstimatorNode(Node):
                 try:
                     estimator = Estimator.load(self.model_path, threads=int(p["onnx_threads"]),
                                                # pipelined, the fovea already runs beside the next first stage
-                                               overlap_fovea=bool(p["overlap_fovea"]) and not p["pipelined"],
+                                               overlap_fovea=bool(p["overlap_fovea"])
+                                               and str(p["scheduling"]).lower() != "pipelined",
                                                fit_mode=str(p["fit_mode"]), joint_names=self.joint_names,
                                                robot_name=str(p["robot_name"]), camera=self.camera)
                 except ModelError as e:
@@ -355,6 +379,7 @@ class EstimatorNode(Node):
             self._last_image_arrival = now
             if self._pending is not None:
                 self.counts["dropped"] += 1
+            self.scheduler.on_image(dropped=self._pending is not None)
             self._pending = (msg, now)
             self._wake.notify()
 
@@ -387,19 +412,31 @@ class EstimatorNode(Node):
         second worker, which may still be finishing the frame before).  Pipelined, it takes an image only once
         the second worker has taken the last first stage: a first stage is never computed to wait or be dropped,
         and the image it reads is the newest when the second worker can soon take it."""
-        while (item := self._take(self._wake, "_pending",
-                                  lambda: not self.pipelined or self._pending_second is None)) is not None:
-            self._guarded(self._process, *item)
+        while (item := self._take(self._wake, "_pending", self._first_worker_free)) is not None:
+            self._guarded(self._process, *item, self._pipelining)
+
+    def _first_worker_free(self) -> bool:
+        """(Lock held.) Whether the first worker may take the newest image, choosing how it runs: pipelined once
+        the second worker has taken the last first stage; one frame at a time once the second worker is idle
+        too, so that frames are finished in order when the scheduler switches back."""
+        if self._pending_second is not None:
+            return False
+        self._pipelining = self.scheduler.choose(time.monotonic())
+        return self._pipelining or not self._second_busy
 
     def _work_second(self) -> None:
         """Pipelined: the second worker finishes the newest first stage (fovea, fit, compare, publish)."""
-        while (frame := self._take(self._wake_second, "_pending_second")) is not None:
+        while (frame := self._take(self._wake_second, "_pending_second", busy="_second_busy")) is not None:
             with self._wake:
                 self._wake.notify()  # the first worker may take the next image
             self._guarded(self._finish, frame)
+            with self._wake:
+                self._second_busy = False
+                self._wake.notify()  # one frame at a time waits for this
 
-    def _take(self, cond: threading.Condition, slot: str, free=lambda: True):
-        """Wait for the one-item ``slot`` (and ``free()``) and empty it; None once the node stops."""
+    def _take(self, cond: threading.Condition, slot: str, free=lambda: True, busy: str | None = None):
+        """Wait for the one-item ``slot`` (and ``free()``) and empty it, setting the flag ``busy`` in the same
+        step; None once the node stops."""
         with cond:
             while self._running and (getattr(self, slot) is None or not free()):
                 cond.wait(0.5)
@@ -407,6 +444,8 @@ class EstimatorNode(Node):
                 return None
             item = getattr(self, slot)
             setattr(self, slot, None)
+            if busy is not None:
+                setattr(self, busy, True)
             return item
 
     def _guarded(self, fn, *args) -> None:
@@ -422,7 +461,7 @@ class EstimatorNode(Node):
             self.counts[what] += 1
 
     # --- one frame ----------------------------------------------------------------------
-    def _process(self, msg: Image, arrival: float) -> None:
+    def _process(self, msg: Image, arrival: float, pipelined: bool = False) -> None:
         if not self.ready:
             self._count("images_rejected")
             return
@@ -445,8 +484,8 @@ class EstimatorNode(Node):
         elif self._last_processed_stamp is not None and stamp < self._last_processed_stamp:
             self._problem("image_stamp", f"image stamp went backwards by {self._last_processed_stamp - stamp:.3f} s "
                                          "(clock reset or replay?): fault timers restarted")
-        frame = _Frame(msg, arrival, rgb, stamp, comparable, t_decode, waited)
-        if not self.pipelined:
+        frame = _Frame(msg, arrival, rgb, stamp, comparable, t_decode, waited, pipelined)
+        if not pipelined:
             self._finish(frame)
             return
         try:
@@ -517,7 +556,7 @@ class EstimatorNode(Node):
         if self._frame_hook is not None:
             self._frame_hook({"stamp": stamp, "arrival": arrival, "published": published, "done": done,
                               "latency": published - arrival, "timings": timings, "dropped": self.counts["dropped"],
-                              "compared": enc is not None,
+                              "compared": enc is not None, "pipelined": frame.pipelined,
                               "fovea_overlapped": bool(getattr(est, "fovea_overlapped", False))})
         if self._dirty:  # a level may have changed: publish at once (the timer covers the rest)
             self._dirty = False
@@ -662,7 +701,8 @@ class EstimatorNode(Node):
                   ("processing rate (Hz)", _num(self._proc_rate.rate(now), 2)),
                   ("latency p50 (ms)", _num(self._latency.percentile(50) * 1e3, 2)),
                   ("latency p99 (ms)", _num(self._latency.percentile(99) * 1e3, 2)),
-                  ("latency last (ms)", _num(self._latency.last * 1e3, 2))]
+                  ("latency last (ms)", _num(self._latency.last * 1e3, 2)),
+                  ("scheduling", self.scheduler.describe())]
         values += [(f"{s} p50 (ms)", _num(w.percentile(50) * 1e3, 2)) for s, w in self._stage.items()]
         values += [("frames processed", str(self.counts["processed"])),
                    ("frames dropped (busy)", str(self.counts["dropped"])),
