@@ -121,8 +121,9 @@ def markdown(r: dict) -> str:
           "| Hz | " + " | ".join(f"{x:.1f}" for x in p["per_minute"]) + " |", "",
           f"Frames: processed {r['final'].get('frames processed')}, dropped while busy "
           f"{r['final'].get('frames dropped (busy)')}, lost in transport {r['final'].get('frames lost in transport')}; "
-          f"latency p50 {r['final'].get('latency p50 (ms)')} ms, p99 {r['final'].get('latency p99 (ms)')} ms "
-          "(last values of the pipeline status).", "", "![soak](soak.png)"]
+          f"latency p50 {r['final'].get('latency p50 (ms)')} ms, p99 {r['final'].get('latency p99 (ms)')} ms; "
+          f"scheduling {r['final'].get('scheduling', 'not reported')} (last values of the pipeline status).", "",
+          "![soak](soak.png)"]
     return "\n".join(L) + "\n"
 
 
