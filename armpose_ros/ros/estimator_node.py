@@ -377,9 +377,10 @@ class EstimatorNode(Node):
         with self._wake:
             self._image_rate.tick(now)
             self._last_image_arrival = now
-            if self._pending is not None:
+            dropped = self._pending is not None
+            if dropped:
                 self.counts["dropped"] += 1
-            self.scheduler.on_image(dropped=self._pending is not None)
+            self.scheduler.on_image(dropped)
             self._pending = (msg, now)
             self._wake.notify()
 
