@@ -169,6 +169,13 @@ class Estimator:
         except ValueError as e:
             raise ModelError(f"model {files.onnx.name}: keypoints unusable for fitting: {e}") from e
 
+    def warm_up(self) -> float:
+        """Fit the model's home cloud once, so that the first camera frame does not wait for the fit's kernels to be
+        compiled (numba, on the first start after an install: :func:`armpose_ros.fitting.warm_up`); seconds taken."""
+        t0 = time.perf_counter()
+        self.fitter.fit(np.asarray(self.metadata.keypoints.P_initial, dtype=float))
+        return time.perf_counter() - t0
+
     # --- one frame -------------------------------------------------------------------
     def estimate(self, image_rgb: np.ndarray, stamp: float | None = None) -> Estimate:
         """Full camera image (H, W, 3) uint8 RGB -> :class:`Estimate`; ``ValueError`` on a bad image."""

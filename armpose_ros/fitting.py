@@ -1,7 +1,8 @@
 """From a predicted point cloud to joint angles: pose estimator, optimizer, refinement, confidence.
 
-Paper sections III.B (pose estimator) and III.C (optimizer), pure numpy/scipy, for any serial
-arm of revolute joints described by a :class:`RobotModel` (the KR 6 R900 sixx here).
+Paper sections III.B (pose estimator) and III.C (optimizer), for any serial arm of revolute joints
+described by a :class:`RobotModel` (the KR 6 R900 sixx here).  The loops run as compiled kernels
+(:mod:`armpose_ros.fit_kernels`, numba): 0.5 ms a fit where numpy's per-call overhead made it 5.4 ms.
 
 Pipeline of :meth:`PoseFitter.fit` for one camera frame:
 
@@ -32,8 +33,7 @@ Pipeline of :meth:`PoseFitter.fit` for one camera frame:
      residuals, w = 1 / (1 + (r / max_error)^2) (IRLS for a Cauchy loss), so the outliers
      that the first pass could not see do not drag the sweeps.  A sweep needs only per-link
      weighted moments of the points (posed with the current frames by 3x3 algebra), so its
-     cost does not grow with the number of points; the sequential part is plain-Python 3x3
-     algebra, faster than numpy for such tiny matrices.
+     cost does not grow with the number of points.
    * Angles are resolved at every step: the closed form gives an angle mod 2 pi; of the
      representatives ``theta + 2 pi k`` inside the joint limits the one closest to ``q_ref``
      (default 0) is taken, and when none is inside, the limit closest in angular distance.
@@ -94,8 +94,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.special import erf
 
+from . import fit_kernels as _k
 from .kinematics import RobotModel
 from .viewpoints import from_viewpoints
 
@@ -126,34 +126,6 @@ class FitResult:
     iterations: int
     nfev: int
     mode: str
-
-
-# 3x3 algebra on row-major 9-tuples of floats: the joint-by-joint passes are sequential and tiny,
-# where plain Python beats numpy's per-call overhead several times.
-def _mm(A, B):
-    a0, a1, a2, a3, a4, a5, a6, a7, a8 = A
-    b0, b1, b2, b3, b4, b5, b6, b7, b8 = B
-    return (a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
-            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
-            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8)
-
-
-def _mv_add(A, v, t):
-    return (A[0] * v[0] + A[1] * v[1] + A[2] * v[2] + t[0], A[3] * v[0] + A[4] * v[1] + A[5] * v[2] + t[1],
-            A[6] * v[0] + A[7] * v[1] + A[8] * v[2] + t[2])
-
-
-def _rot_py(u, a):
-    x, y, z = u
-    c, s = math.cos(a), math.sin(a)
-    C = 1.0 - c
-    return (c + x * x * C, x * y * C - z * s, x * z * C + y * s,
-            y * x * C + z * s, c + y * y * C, y * z * C - x * s,
-            z * x * C - y * s, z * y * C + x * s, c + z * z * C)
-
-
-_EYE9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-_ZERO3 = (0.0, 0.0, 0.0)
 
 
 class PoseFitter:
@@ -270,15 +242,16 @@ class PoseFitter:
             s = slice(self._start[j], self._start[j + 1])
             a[s] = (Ps[s] - self._C0[j][:3, 3]) @ self._C0[j][:3, :3]
         self._a = a  # sorted points in the frame of the joint that carries them
-        # own-link points about their joint's axis: height, perpendicular part, radius (for eq. 4)
-        self._own_ua, self._own_ap, self._own_ra = [], [], []
+        # own-link points about their joint's axis: height, perpendicular part, radius (for eq. 4), sorted order
+        ua = np.zeros(self.m)
+        ap = np.zeros((self.m, 3))
         for j in range(self.dof):
-            aj = a[self._start[j]:self._start[j + 1]]
-            ua = aj @ self.axes[j]
-            ap = aj - ua[:, None] * self.axes[j]
-            self._own_ua.append(ua)
-            self._own_ap.append(ap)
-            self._own_ra.append(np.linalg.norm(ap, axis=1))
+            s = slice(self._start[j], self._start[j + 1])
+            ua[s] = a[s] @ self.axes[j]
+            ap[s] = a[s] - ua[s, None] * self.axes[j]
+        self._own = (ua, ap, np.linalg.norm(ap, axis=1))
+        self._g = (ks + 1).astype(np.int64)  # the frame carrying each sorted point: 0 base, j + 1 joint j's child
+        self._st = self._start.astype(np.int64)
         counts = self.m - self._start[:self.dof]
         short = [model.joint_names[j] for j in range(self.dof) if counts[j] < self.min_points]
         if short:
@@ -305,50 +278,27 @@ class PoseFitter:
         self._GR_eye = [bool(np.abs(g - np.eye(3)).max() < 1e-14) for g in self._GR]
         self._GR[self._GR_eye] = np.eye(3)  # exact, so that skipping the product changes nothing
         self._Gt = G[:, :3, 3].copy()
-        self._GR_py = [tuple(g.ravel().tolist()) for g in self._GR]
-        self._Gt_py = [tuple(g.tolist()) for g in self._Gt]
         self.axes = np.stack([jt.axis / np.linalg.norm(jt.axis) for jt in m.revolute])
-        self._axes_py = [tuple(float(v) for v in u) for u in self.axes]
         self._C0 = np.stack([H[c] for c in child])
         self._lower = m.lower.astype(float)
         self._upper = m.upper.astype(float)
         self._lim = list(zip(self._lower.tolist(), self._upper.tolist(), strict=True))
+        self._chain = _k.Chain(self._GR, np.array(self._GR_eye), self._Gt, self.axes, self._lower, self._upper)
 
     def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Frames of the actuated joints' child links at q: R (dof, 3, 3), t (dof, 3) in the base frame."""
-        Rn, tn = _EYE9, _ZERO3
-        Rs, ts = [], []
-        for j, qj in enumerate(np.asarray(q, dtype=float).tolist()):
-            tn = _mv_add(Rn, self._Gt_py[j], tn)
-            Rn = _mm(Rn if self._GR_eye[j] else _mm(Rn, self._GR_py[j]), _rot_py(self._axes_py[j], qj))
-            Rs.append(Rn)
-            ts.append(tn)
-        return np.array(Rs).reshape(self.dof, 3, 3), np.array(ts)
+        return _k.fk(self._chain, np.ascontiguousarray(q, dtype=float))
 
     def _pose_s(self, frames, idx=None) -> np.ndarray:
         """Posed keypoints in the internal (sorted) order; only those at ``idx`` if given."""
-        R, t = frames
-        g = self._ks + 1  # frame index per point, 0 = base
-        a = self._a
-        if idx is not None:
-            g, a = g[idx], a[idx]
-        Rx = np.concatenate([np.eye(3)[None], R])
-        tx = np.concatenate([np.zeros((1, 3)), t])
-        return np.einsum("mij,mj->mi", Rx[g], a) + tx[g]
+        g, a = (self._g, self._a) if idx is None else (self._g[idx], self._a[idx])
+        return _k.pose(frames[0], frames[1], g, a)
 
     def _jac_s(self, frames, Pm, idx=None) -> np.ndarray:
         """d P_i / d q_j = w_j x (P_i - o_j) for points downstream of joint j: (m, 3, dof), sorted order.
 
         With ``idx``, ``Pm`` holds only those points and the rows are theirs."""
-        R, t = frames
-        w = np.einsum("jab,jb->ja", R, self.axes)  # joint axes in the base frame
-        d = Pm[:, None, :] - t[None]  # (m, dof, 3)
-        J = np.empty((len(Pm), 3, self.dof))
-        J[:, 0] = w[:, 1] * d[..., 2] - w[:, 2] * d[..., 1]
-        J[:, 1] = w[:, 2] * d[..., 0] - w[:, 0] * d[..., 2]
-        J[:, 2] = w[:, 0] * d[..., 1] - w[:, 1] * d[..., 0]
-        J *= (self._down_s if idx is None else self._down_s[idx])[:, None, :]
-        return J
+        return _k.jac(self._chain, frames[0], frames[1], Pm, self._down_s if idx is None else self._down_s[idx])
 
     def pose_points(self, q) -> np.ndarray:
         """The keypoints posed at q (m, 3), in the caller's order; equals ``model.pose_points`` (eq. 2)."""
@@ -444,173 +394,10 @@ class PoseFitter:
             raise ValueError(f"expected clouds of shape ({len(T_V)}, {self.m}, 3), got {P_views.shape}")
         return from_viewpoints(P_views, T_V).mean(axis=0)
 
-    def _group_moments(self, P, w) -> np.ndarray:
-        """Per own-link group g: sum_i w_i [1, a_i]^T [1, y_i] (dof, 4, 4), a_i in joint g's frame.
-
-        These do not depend on q, so they are computed once per set of weights; a sweep poses them
-        with the current frames (:meth:`_base_moments`) instead of posing every point.
-        """
-        X1 = np.empty((self.m, 4))
-        X1[:, 0] = w
-        np.multiply(self._a, w[:, None], out=X1[:, 1:])
-        Y1 = np.empty((self.m, 4))
-        Y1[:, 0] = 1.0
-        Y1[:, 1:] = P
-        cs = np.zeros((self.m + 1, 4, 4))
-        np.cumsum(X1[:, :, None] * Y1[:, None, :], axis=0, out=cs[1:])
-        return cs[self._start[1:]] - cs[self._start[:-1]]
-
-    @staticmethod
-    def _base_moments(G, F) -> np.ndarray:
-        """Group moments with the model points posed by the frames F: x_i = R_g a_i + t_g."""
-        R, t = F
-        H = np.empty_like(G)
-        H[:, 0] = G[:, 0]
-        W, Y = G[:, 0, 0], G[:, 0, 1:]
-        H[:, 1:, 0] = np.einsum("gab,gb->ga", R, G[:, 1:, 0]) + W[:, None] * t
-        H[:, 1:, 1:] = R @ G[:, 1:, 1:] + t[:, :, None] * Y[:, None, :]
-        return H
-
-    def _moments(self, P, w, local=None):
-        """The sweep's moments for weights w: (shared groups, local-only groups or None)."""
-        if local is not None and local.any():
-            return self._group_moments(P, w * ~local), self._group_moments(P, w * local)
-        return self._group_moments(P, w), None
-
-    def _solve_axis(self, j: int, M, q_j: float, ref: float) -> float:
-        """theta = atan2(S, C) of the one-axis fit from M = sum_i w_i a_i b_i^T (row-major 9 floats)."""
-        ux, uy, uz = self._axes_py[j]
-        m0, m1, m2, m3, m4, m5, m6, m7, m8 = M
-        uMu = (ux * (m0 * ux + m1 * uy + m2 * uz) + uy * (m3 * ux + m4 * uy + m5 * uz)
-               + uz * (m6 * ux + m7 * uy + m8 * uz))
-        Cc = m0 + m4 + m8 - uMu
-        Ss = (m5 - m7) * ux + (m6 - m2) * uy + (m1 - m3) * uz
-        if Cc * Cc + Ss * Ss <= 1e-30:  # no point off the axis: keep the angle
-            return q_j
-        return self.resolve(math.atan2(Ss, Cc), j, ref)
-
-    def _own_pass(self, q, P, w, q_ref, obs=None):
-        """The paper's eq. (4), in place on q: joint j from the points of its own link.
-
-        The predicted points b_i are taken into joint j's frame before its rotation, built from
-        the angles just found for joints < j (their effect undone); the model points a_i are the
-        fixed home points in the frame after it.  The one-axis rotation b = Rot(u, theta) a is
-        solved in closed form: theta = atan2(S, C), C = sum w a_perp . b_perp,
-        S = sum w u . (a_perp x b_perp).  For this first pass, before any point has been judged,
-        each point's weight is made robust with what a rotation about u cannot change: its
-        distance to the axis and its height along it.  A point whose radius or height differs
-        from the model's by e gets weight (r_a / r_b) / (1 + e^2 / max_error^2), which bounds the
-        pull of gross outliers far from the axis; noise-free points keep weight 1 (exact result).
-        A joint whose own link has fewer than min_points usable points is fitted from its
-        downstream points as posed at the current q.
-        """
-        st = self._start
-        Rn, tn = _EYE9, _ZERO3
-        s2 = self.max_error ** 2
-        for j in range(self.dof):
-            Rp = Rn if self._GR_eye[j] else _mm(Rn, self._GR_py[j])
-            tp = _mv_add(Rn, self._Gt_py[j], tn)
-            if obs is None or obs[j]:
-                Rpre, tpre = np.array(Rp).reshape(3, 3), np.array(tp)
-                sl = slice(st[j], st[j + 1])
-                wj = w[sl]
-                u = self.axes[j]
-                if np.count_nonzero(wj) >= self.min_points:
-                    ua, ap, ra = self._own_ua[j], self._own_ap[j], self._own_ra[j]
-                else:
-                    sl = slice(st[j], self.m)
-                    wj = w[sl]
-                    F = self.fk(q)
-                    a = (self._pose_s(F)[sl] - F[1][j]) @ F[0][j]
-                    ua = a @ u
-                    ap = a - ua[:, None] * u
-                    ra = np.sqrt(np.einsum("ij,ij->i", ap, ap))
-                b = (P[sl] - tpre) @ Rpre
-                ub = b @ u
-                bp = b - ub[:, None] * u
-                rb = np.sqrt(np.einsum("ij,ij->i", bp, bp))
-                wt = wj * ra / np.maximum(rb, 1e-9) / (1.0 + ((rb - ra) ** 2 + (ub - ua) ** 2) / s2)
-                M = ((ap * wt[:, None]).T @ bp).ravel().tolist()
-                q[j] = self._solve_axis(j, M, float(q[j]), float(q_ref[j]))
-            Rn = _mm(Rp, _rot_py(self._axes_py[j], float(q[j])))
-            tn = tp
-        return q
-
-    def _sweep(self, q, moments, q_ref, obs=None, F=None):
-        """One downstream pass (block coordinate descent), in place on q; returns the new frames.
-
-        Joint j is fitted to all points on the links it moves: the model points posed with the
-        current angles of the later joints, expressed in joint j's frame after its rotation (the
-        later joints' effect thus removed), against the predicted points in its frame before the
-        rotation (the earlier joints' new angles undone).  With M = sum_i w_i a_i b_i^T the fit is
-        the closed form of :meth:`_solve_axis`.  M comes from the per-link weighted moments of
-        :meth:`_moments` (posed with the current frames, summed over the links downstream), so a
-        sweep costs O(dof) small-matrix algebra, independent of the number of points.  Points
-        marked local (in ``moments``) only enter their own joint's fit.  ``F``: frames at q if known.
-        """
-        F = self.fk(q) if F is None else F
-        Gs, Gl = moments
-        H = np.cumsum(self._base_moments(Gs, F)[::-1], axis=0)[::-1]
-        if Gl is not None:
-            H = H + self._base_moments(Gl, F)
-        B, c = self._moments_in_frames(H, F)
-        Bl, cl = B.reshape(self.dof, 9).tolist(), c.tolist()
-        ql, rl = q.tolist(), np.asarray(q_ref, dtype=float).tolist()
-        Rs, ts = [], []
-        Rn, tn = _EYE9, _ZERO3
-        for j in range(self.dof):
-            Rp = Rn if self._GR_eye[j] else _mm(Rn, self._GR_py[j])
-            tp = _mv_add(Rn, self._Gt_py[j], tn)
-            if obs is None or obs[j]:
-                b, (c0, c1, c2) = Bl[j], cl[j]
-                t0, t1, t2 = tp
-                N = (b[0] - c0 * t0, b[1] - c0 * t1, b[2] - c0 * t2, b[3] - c1 * t0, b[4] - c1 * t1, b[5] - c1 * t2,
-                     b[6] - c2 * t0, b[7] - c2 * t1, b[8] - c2 * t2)
-                ql[j] = self._solve_axis(j, _mm(N, Rp), ql[j], rl[j])
-            Rn = _mm(Rp, _rot_py(self._axes_py[j], ql[j]))
-            tn = tp
-            Rs.append(Rn)
-            ts.append(tn)
-        q[:] = ql
-        return np.array(Rs).reshape(self.dof, 3, 3), np.array(ts)
-
-    def _moments_in_frames(self, mom, F):
-        """B_j = R_j^T (XY - t_j Y^T), c_j = R_j^T (X - W t_j): the moments of a_i = R_j^T (x_i - t_j)."""
-        R, t = F
-        W, Y, X, XY = mom[:, 0, 0], mom[:, 0, 1:], mom[:, 1:, 0], mom[:, 1:, 1:]
-        B = np.einsum("jba,jbc->jac", R, XY - t[:, :, None] * Y[:, None, :])
-        c = np.einsum("jba,jb->ja", R, X - W[:, None] * t)
-        return B, c
-
-    def _irls_weights(self, r, kept):
-        """Cauchy weights of the residuals at the current estimate, zero for dropped points."""
-        return kept / (1.0 + (r / self.max_error) ** 2)
-
-    def _sweeps(self, q, P, kept, q_ref, obs, n, local=None, F=None, r=None, every=1):
-        """n downstream sweeps, re-weighting (IRLS) from the residuals every ``every`` sweeps.
-
-        Returns the frames and residuals at the final q.
-        """
-        mom = None
-        for i in range(n):
-            if F is None:
-                F = self.fk(q)
-            if mom is None or i % every == 0:
-                if r is None:
-                    r = self._res_s(q, P, F)
-                mom = self._moments(P, self._irls_weights(r, kept), local)
-            F = self._sweep(q, mom, q_ref, obs=obs, F=F)
-            r = None
-        if F is None:
-            F = self.fk(q)
-        return F, (self._res_s(q, P, F) if r is None else r)
-
     def _estimate(self, P, valid, q_ref, obs, sweeps) -> np.ndarray:
-        q = q_ref.copy()
-        self._own_pass(q, P, valid.astype(float), q_ref, obs=obs)
-        if self.downstream and sweeps > 0:
-            self._sweeps(q, P, valid, q_ref, obs, sweeps)
-        return q
+        """Eq. (4): the own-link pass, then ``sweeps`` downstream sweeps (:func:`fit_kernels.estimate`)."""
+        return _k.estimate(self._chain, q_ref, P, valid, obs, int(sweeps), self.downstream, self._st, self._g, self._a,
+                           *self._own, self.min_points, self.max_error)
 
     def estimate(self, P_predict, mask=None, q_ref=None, sweeps: int | None = None) -> np.ndarray:
         """Eq. (4) joint by joint from the base on the points in ``mask`` (all by default).
@@ -631,43 +418,17 @@ class PoseFitter:
         return np.linalg.norm(self.pose_points(q) - np.asarray(P_predict, dtype=float), axis=1)
 
     def _res_s(self, q, P, F=None):
-        d = self._pose_s(self.fk(q) if F is None else F) - P
-        return np.sqrt(np.einsum("ij,ij->i", d, d))
-
-    def _protect(self, cand, kept, r):
-        """Un-drop the best candidates of a link that would keep fewer than min_keep points."""
-        st = self._start
-        left = np.concatenate([[0], np.cumsum(kept & ~cand)])
-        n_after = left[st[1:]] - left[st[:-1]]
-        for j in np.flatnonzero(n_after < self.min_keep):
-            idx = np.flatnonzero(cand[st[j]:st[j + 1]]) + st[j]
-            need = min(self.min_keep - n_after[j], len(idx))
-            if need > 0:
-                cand[idx[np.argsort(r[idx])[:need]]] = False
-        return cand
+        R, t = self.fk(q) if F is None else F
+        return _k.residuals(R, t, self._g, self._a, P)
 
     def _drop_loop(self, q, P, valid, q_ref, obs):
-        """Paper III.C: drop the worst points and re-estimate until the worst kept error < max_error."""
-        kept = valid.copy()
-        it = 0
-        r = self._res_s(q, P)
-        while True:
-            over = kept & (r >= self.max_error)
-            droppable = self._protect(over.copy(), kept, r) if over.any() else over
-            # protected points above the threshold stay, for their own joint's fit only
-            local = over & ~droppable
-            if it >= self.max_iterations or not droppable.any():
-                break
-            cand = droppable & (r >= self.drop_ratio * r[droppable].max())
-            kept &= ~cand
-            it += 1
-            if not self.downstream:  # the paper's re-estimate: eq. (4) again on the kept points
-                q = self._own_pass(q_ref.copy(), P, kept.astype(float), q_ref, obs=obs)
-                r = self._res_s(q, P)
-                continue
-            _, r = self._sweeps(q, P, kept, q_ref, obs, max(1, self.reestimate_sweeps), local=local, r=r,
-                                every=max(1, self.reestimate_sweeps))
-        return q, kept, local, it
+        """Paper III.C: drop the worst points and re-estimate until the worst kept error < max_error
+        (:func:`fit_kernels.drop_loop`).  Returns (q, kept, local, iterations)."""
+        q = np.array(q, dtype=float)
+        kept, local, it = _k.drop_loop(self._chain, q, P, valid, q_ref, obs, self._st, self._g, self._a, *self._own,
+                                       self.min_points, self.max_error, self.drop_ratio, self.max_iterations,
+                                       self.min_keep, self.downstream, self.reestimate_sweeps)
+        return q, kept, local, int(it)
 
     def _refine(self, q, P, kept, obs):
         """All angles at once: robust (Cauchy) least squares over the kept points, within the limits.
@@ -723,77 +484,16 @@ class PoseFitter:
         step below ``refine_tol``, or ``refine_max_nfev`` evaluations.  Unobserved joints (``free``
         False) are not moved.
         """
-        s2 = self.refine_scale ** 2
-        A, dof, tol = self.metric, self.dof, self.refine_tol
-        lo, hi = self._lower, self._upper
-
-        def evaluate(x):
-            F = self.fk(x)
-            Pm = self._pose_s(F, idx)  # the kept points only
-            d = Pm - target
-            if A is not None:
-                d = d @ A.T
-            r = d.ravel()
-            return F, Pm, r, 0.5 * s2 * np.log1p(r * r / s2).sum()
-
-        F, Pm, r, cost = evaluate(x)
-        nfev, lam = 1, 1e-3
-        while nfev < self.refine_max_nfev:
-            J = self._jac_s(F, Pm, idx)
-            if A is not None:
-                J = np.einsum("ij,kjd->kid", A, J)
-            J = J.reshape(-1, dof)
-            z = r * r / s2
-            w = 1.0 / (1.0 + z)
-            g = J.T @ (w * r)
-            act = free & ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
-            if not act.any() or np.max(np.abs(g[act])) <= tol * max(cost, 1e-300):
-                break
-            # Gauss-Newton curvature of the robust cost (Triggs' correction, as in scipy): rho' + 2 rho'' z for
-            # the inliers, floored at a fraction of the IRLS weight for the rest.  With scipy's near-zero floor, 7
-            # of 120 network clouds stopped at a higher cost than scipy's (up to 18 %); at 0.3 they reach its cost
-            h = np.maximum((1.0 - z) * w * w, _CURV_FLOOR * w)
-            H = (J[:, act].T * h) @ J[:, act]
-            D = np.maximum(np.diag(H), 1e-12)
-            accepted = False
-            while nfev < self.refine_max_nfev:
-                step = np.zeros(dof)
-                step[act] = np.linalg.solve(H + lam * np.diag(D), -g[act])
-                x_new = np.clip(x + step, lo, hi)
-                trial = evaluate(x_new)
-                nfev += 1
-                if trial[3] < cost:
-                    accepted = True
-                    break
-                lam *= 10.0
-            if not accepted:
-                break
-            dcost, dx = cost - trial[3], np.linalg.norm(x_new - x)
-            x, (F, Pm, r, cost) = x_new, trial
-            lam = max(lam * 0.1, 1e-9)
-            if dcost <= tol * cost or dx <= tol * (tol + np.linalg.norm(x)):
-                break
-        return x, nfev
+        A = np.eye(3) if self.metric is None else self.metric
+        x, nfev = _k.refine_lm(self._chain, np.asarray(x, dtype=float), self._g[idx], self._a[idx], self._down_s[idx],
+                               np.ascontiguousarray(target), A, free, self.refine_scale, self.refine_tol,
+                               self.refine_max_nfev, _CURV_FLOOR)
+        return x, int(nfev)
 
     def _confidence_s(self, q, P, kept, obs):
-        F = self.fk(q)
-        Pm = self._pose_s(F)
-        d = Pm - P
-        r2 = np.where(kept, np.einsum("ij,ij->i", d, d), 0.0)
-        w = np.where(kept, 1.0 / (1.0 + r2 / self.refine_scale ** 2), 0.0)
-        sw = w.sum()
-        sigma = self.sigma_floor if sw <= 0 else max(self.sigma_floor, math.sqrt((w @ r2) / (3.0 * sw)))
-        J = self._jac_s(F, Pm) * np.sqrt(w)[:, None, None]
-        J = J.reshape(-1, self.dof)
-        Hm = J.T @ J
-        eps = 1e-12 + 1e-10 * np.trace(Hm)
-        cov = sigma ** 2 * np.linalg.inv(Hm + eps * np.eye(self.dof))
-        sigma_q = np.sqrt(np.clip(np.diag(cov), 0.0, None)) * self.sigma_scale
-        n_eff = np.concatenate([np.cumsum(w[::-1])[::-1], [0.0]])[self._start[:self.dof]]
-        conf = erf(self.angle_tolerance / (math.sqrt(2.0) * np.maximum(sigma_q, 1e-300)))
-        conf = conf * np.minimum(1.0, n_eff / self.min_support)
-        conf = np.where(obs, conf, 0.0)
-        return np.clip(conf, 0.0, 1.0), sigma_q
+        return _k.confidence(self._chain, np.asarray(q, dtype=float), P, kept, obs, self._st, self._g, self._a,
+                             self._down_s, self.refine_scale, self.sigma_floor, self.sigma_scale, self.angle_tolerance,
+                             self.min_support)
 
     def confidence(self, q, P_predict, kept=None) -> tuple[np.ndarray, np.ndarray]:
         """(confidence, sigma_q) per joint at q from the kept points (all by default), see the module doc."""
@@ -832,7 +532,8 @@ class PoseFitter:
         if mode == "refine":
             q, nfev = self._refine(q, Ps, kept, obs)
         elif self.final_sweeps and self.downstream:
-            self._sweeps(q, Ps, kept, q_ref, obs, self.final_sweeps, local=local, every=2)
+            _k.sweeps(self._chain, q, Ps, kept, q_ref, obs, self.final_sweeps, local, bool(local.any()), np.empty(0), 2,
+                      self._st, self._g, self._a, self.max_error)
         q = self._resolve_all(q, q_ref)
         if not obs.all():
             q = np.where(obs, q, q_ref)
@@ -841,6 +542,28 @@ class PoseFitter:
         r[~ms] = np.nan
         return FitResult(q=q, confidence=conf, sigma_q=sigma_q, kept=kept[self._inv], residual=r[self._inv],
                          observed=obs, iterations=it, nfev=nfev, mode=mode)
+
+
+def warm_up(metadata_path=None) -> float:
+    """Compile the fit's kernels (or load them from numba's cache) by fitting a model's home cloud in each mode.
+
+    The first fit in a fresh install compiles them, about 40 s on 2 GHz cores; later processes load them from the
+    cache in ``__pycache__`` in well under a second.  ``make`` runs this once after the set-up (``python -m
+    armpose_ros.fitting``) and the node at its start, so no camera frame waits for the compiler.  ``metadata_path``:
+    the model metadata JSON (default: the shipped model's).  Returns the seconds it took.
+    """
+    import time
+
+    from .metadata import ModelMetadata
+    from .paths import data_file
+
+    t0 = time.perf_counter()
+    md = ModelMetadata.load(data_file("models", "kr6r900sixx.json") if metadata_path is None else metadata_path)
+    kp = md.keypoints
+    fitter = PoseFitter(md.robot, kp.P_initial, kp.labels, T_V=md.T_V, allow_unobserved=True)
+    for mode in MODES:
+        fitter.fit(kp.P_initial, mode=mode)
+    return time.perf_counter() - t0
 
 
 def camera_depth_metric(T_base_camera, depth_weight: float) -> np.ndarray:
@@ -877,4 +600,8 @@ def corrupt(P: np.ndarray, rng: np.random.Generator, noise: float = 0.005, outli
     return out, is_out
 
 
-__all__ = ["FitResult", "PoseFitter", "MODES", "camera_depth_metric", "corrupt"]
+__all__ = ["FitResult", "PoseFitter", "MODES", "camera_depth_metric", "corrupt", "warm_up"]
+
+
+if __name__ == "__main__":
+    print(f"pose fit kernels ready ({warm_up():.1f} s)")

@@ -354,3 +354,21 @@ def test_refine_solver_is_checked(kp):
     _tool, m, P0, lab = kp
     with pytest.raises(ValueError, match="refine_solver"):
         PoseFitter(m, P0, lab, refine_solver="newton")
+
+
+def test_warm_up_compiles_the_kernels_and_the_shipped_home_cloud_fits_at_home():
+    from armpose_ros import fit_kernels
+    from armpose_ros.fitting import warm_up
+    from armpose_ros.metadata import ModelMetadata
+    from armpose_ros.paths import data_file
+
+    assert warm_up() > 0
+    for kernel in (fit_kernels.estimate, fit_kernels.drop_loop, fit_kernels.refine_lm, fit_kernels.confidence,
+                   fit_kernels.sweeps):
+        assert kernel.signatures, f"{kernel.__name__} was not compiled by the warm-up"
+    md = ModelMetadata.load(data_file("models", "kr6r900sixx.json"))
+    f = PoseFitter(md.robot, md.keypoints.P_initial, md.keypoints.labels)
+    for mode in ("paper", "refine"):
+        res = f.fit(md.keypoints.P_initial, mode=mode)
+        np.testing.assert_allclose(res.q, 0.0, atol=1e-9)
+        assert res.kept.all() and np.nanmax(res.residual) < 1e-9

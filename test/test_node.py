@@ -371,6 +371,38 @@ def test_frames_arriving_while_busy_are_dropped_and_counted(make_node):
     assert arr is not None
 
 
+class WarmingLookupEstimator(LookupEstimator):
+    """The lookup double with a warm-up that takes ``warm_s`` (the real one compiles the fit on a first start)."""
+
+    def __init__(self, robot, camera, warm_s: float):
+        super().__init__(robot, camera)
+        self.warm_s, self.warmed_at, self.first_estimate_at = warm_s, None, None
+
+    def warm_up(self):
+        time.sleep(self.warm_s)
+        self.warmed_at = time.monotonic()
+        return self.warm_s
+
+    def estimate(self, image_rgb, stamp=None):
+        if self.first_estimate_at is None:
+            self.first_estimate_at = time.monotonic()
+        return super().estimate(image_rgb, stamp)
+
+
+def test_the_warm_up_runs_before_the_first_frame_and_is_reported(make_node, robot_and_camera):
+    est = WarmingLookupEstimator(*robot_and_camera, warm_s=1.5)
+    node, drv = make_node(estimator=est)
+    t0 = 4500.0
+    drv.send_joints(t0, np.zeros(6))
+    drv.send_image(t0, wait=False)
+    arr = drv.wait_diag(pipeline_has("compiling the pose fit", DiagnosticStatus.STALE), 3.0)
+    assert arr is not None, "the warm-up is not on the pipeline status"
+    assert drv.wait_until(lambda: any(e.header.stamp == to_time(t0) for e in drv.estimates), 5.0)
+    assert est.first_estimate_at >= est.warmed_at  # the image waited for the warm-up, it was not lost
+    assert node.counts["processed"] == 1
+    assert drv.wait_diag(lambda a: "compiling" not in status(a, "pipeline").message, 3.0) is not None
+
+
 def _tagged_image(drv, tag):
     img = drv.image.copy()
     img[0, 0, 0] = tag  # the staged double reads it back to name the frame

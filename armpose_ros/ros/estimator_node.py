@@ -191,6 +191,7 @@ class EstimatorNode(Node):
         self._pending = None  # the newest image not taken yet: (msg, arrival)
         self._pending_second = None  # pipelined: the newest first stage not finished yet
         self._second_busy = False  # the second worker is finishing a frame
+        self._warming = False  # the first worker is warming the estimator up (before its first frame)
         self._pipelining = False  # the first worker's choice for the image it took last
         self._wake_second = threading.Condition(self._lock)
         self._running = True
@@ -413,8 +414,29 @@ class EstimatorNode(Node):
         second worker, which may still be finishing the frame before).  Pipelined, it takes an image only once
         the second worker has taken the last first stage: a first stage is never computed to wait or be dropped,
         and the image it reads is the newest when the second worker can soon take it."""
+        self._warm_up()
         while (item := self._take(self._wake, "_pending", self._first_worker_free)) is not None:
             self._guarded(self._process, *item, self._pipelining)
+
+    def _warm_up(self) -> None:
+        """Before the first frame: the estimator's warm-up (compiling the fit on the first start after an install,
+        about 40 s; loading it from the cache after), reported on the pipeline status while it runs.  Images that
+        arrive meanwhile wait in the one-image slot, as when busy."""
+        warm = getattr(self.estimator, "warm_up", None) if self.ready else None
+        if not callable(warm):
+            return
+        with self._lock:
+            self._warming = True
+            self._dirty = True
+        try:
+            seconds = warm()
+            self.get_logger().info(f"pose fit ready ({seconds:.1f} s to compile or load)")
+        except Exception as e:  # the first frame will show what is wrong; the warm-up only saves it time
+            self._problem("processing", f"warm-up failed: {type(e).__name__}: {e}")
+        finally:
+            with self._lock:
+                self._warming = False
+                self._dirty = True
 
     def _first_worker_free(self) -> bool:
         """(Lock held.) Whether the first worker may take the newest image, choosing how it runs: pipelined once
@@ -685,6 +707,9 @@ class EstimatorNode(Node):
         problems = self._active_problems(now)
         if not self.ready:
             level, msg = Level.ERROR, f"not estimating: {self.setup_error}"
+        elif self._warming:
+            level, msg = Level.STALE, ("starting: compiling the pose fit (on the first start after an install, "
+                                       "about 40 s on 2 GHz cores; cached after)")
         elif images_stale:
             topic = self._image_sub.topic_name
             level, msg = Level.STALE, (f"no image received yet on {topic}" if image_age is None
