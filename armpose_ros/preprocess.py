@@ -72,8 +72,13 @@ def crop_and_resize(image: np.ndarray, crop, out_size: tuple[int, int]) -> np.nd
 
 
 def normalize(image_rgb: np.ndarray, mean, std) -> np.ndarray:
-    """uint8 (H, W, 3) or (B, H, W, 3) RGB -> float32 NCHW normalized."""
-    x = image_rgb.astype(np.float32) * (1.0 / 255.0)
-    x = (x - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
-    x = np.moveaxis(x, -1, -3)
-    return np.ascontiguousarray(x[None] if x.ndim == 3 else x)
+    """uint8 (H, W, 3) or (B, H, W, 3) RGB -> float32 NCHW normalized: (x / 255 - mean) / std.
+
+    The channels are moved first, on the uint8 image, then the arithmetic runs in place: the same float32 operations
+    in the same order as the training's (so the same values), with one float array instead of four."""
+    u = np.moveaxis(np.asarray(image_rgb), -1, -3)
+    x = np.ascontiguousarray(u[None] if u.ndim == 3 else u, dtype=np.float32)
+    x *= 1.0 / 255.0
+    x -= np.asarray(mean, np.float32)[:, None, None]
+    x /= np.asarray(std, np.float32)[:, None, None]
+    return x

@@ -36,6 +36,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numba  # noqa: E402
 import scipy  # noqa: E402
 from machine import cpu_name  # noqa: E402
 
@@ -147,7 +148,8 @@ def markdown(results: dict) -> str:
     env = results["environment"]
     L = ["# Pose estimator + optimizer benchmark", "",
          f"`benchmarks/fitting.py`, {env['date']}; CPU: {env['cpu']} ({env['cores']} cores, shared); "
-         f"Python {env['python']}, numpy {env['numpy']}, scipy {env['scipy']}.", "",
+         f"Python {env['python']}, numpy {env['numpy']}, scipy {env['scipy']}, "
+         f"numba {env.get('numba', '?')} (the fit's compiled kernels).", "",
          "Clouds: the committed keypoints at random poses within the joint limits, Gaussian noise 5 mm per "
          "coordinate on every point, 30 % of the points replaced by outliers (half displaced 5-50 cm, half uniform "
          "in the workspace). Errors wrapped to +-180 deg; `PoseFitter` defaults.", ""]
@@ -192,7 +194,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     results = {"environment": {"date": time.strftime("%Y-%m-%d"), "cpu": cpu_name(), "cores": os.cpu_count(),
                                "python": platform.python_version(), "numpy": np.__version__,
-                               "scipy": scipy.__version__},
+                               "scipy": scipy.__version__, "numba": numba.__version__},
                "tools": []}
     for tool in args.tools:
         print(f"benchmarking tool '{tool}' ...", file=sys.stderr, flush=True)

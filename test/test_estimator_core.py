@@ -199,3 +199,16 @@ def test_overlay_draws_skeletons_points_and_bars(estimator, camera):
     # without an encoder reading or reports it still draws the estimate
     out2 = draw_overlay(img, robot, camera, q)
     assert CYAN in {tuple(c) for c in out2.reshape(-1, 3)}
+
+
+@pytest.mark.parametrize("shape", [(128, 128, 3), (3, 96, 96, 3)])
+def test_normalize_is_the_training_formula_exactly_in_nchw(shape):
+    from armpose_ros.preprocess import normalize
+
+    img = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    x = normalize(img, mean, std)
+    ref = (img.astype(np.float32) * np.float32(1 / 255) - np.float32(mean)) / np.float32(std)
+    ref = np.moveaxis(ref if ref.ndim == 4 else ref[None], -1, 1)
+    assert x.dtype == np.float32 and x.flags.c_contiguous and x.shape == ref.shape
+    np.testing.assert_array_equal(x, ref)
