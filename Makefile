@@ -29,7 +29,7 @@ $(STAMP): $(PY) requirements.txt requirements-train.txt requirements-dev.txt set
 	@$(PY) -c "import rclpy, torch, mujoco, onnxruntime, trimesh, xacro, yourdfpy, rtbdata, rosbags" \
 	  || { echo "dependency installation failed"; exit 1; }
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
-	@echo "compiling the pose fit's kernels once (numba, about 40 s; cached in armpose_ros/__pycache__)"
+	@echo "compiling the pose fit's kernels once (numba, under a minute; cached in armpose_ros/__pycache__)"
 	$(PY) -m armpose_ros.fitting
 	touch $(STAMP)
 
