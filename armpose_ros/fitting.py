@@ -282,7 +282,6 @@ class PoseFitter:
         self._C0 = np.stack([H[c] for c in child])
         self._lower = m.lower.astype(float)
         self._upper = m.upper.astype(float)
-        self._lim = list(zip(self._lower.tolist(), self._upper.tolist(), strict=True))
         self._chain = _k.Chain(self._GR, np.array(self._GR_eye), self._Gt, self.axes, self._lower, self._upper)
 
     def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
@@ -313,19 +312,10 @@ class PoseFitter:
     def resolve(self, theta: float, j: int, ref: float = 0.0) -> float:
         """theta (mod 2 pi) -> the representative within joint j's limits closest to ref, else the
         limit closest in angular distance (the exact constrained optimum of the one-axis fit)."""
-        lo, hi = self._lim[j]
-        two_pi = 2.0 * math.pi
-        k0 = math.ceil((lo - theta) / two_pi)
-        k1 = math.floor((hi - theta) / two_pi)
-        if k1 >= k0:
-            k = min(max(round((ref - theta) / two_pi), k0), k1)
-            return theta + two_pi * k
-        d_lo = abs(math.remainder(theta - lo, two_pi))
-        d_hi = abs(math.remainder(theta - hi, two_pi))
-        return lo if d_lo <= d_hi else hi
+        return float(_k.resolve(float(theta), self._lower[j], self._upper[j], float(ref)))
 
     def _resolve_all(self, q, q_ref):
-        return np.array([self.resolve(float(q[j]), j, float(q_ref[j])) for j in range(self.dof)])
+        return np.array([self.resolve(q[j], j, q_ref[j]) for j in range(self.dof)])
 
     # --- input checks -----------------------------------------------------------------
     def _check_T_V(self, T_V) -> np.ndarray:
