@@ -259,7 +259,7 @@ def group_moments(P, w, a, st):
 
 @_jit
 def _base_moments(G, R, t, H):
-    """``PoseFitter._base_moments``, added into H (dof, 4, 4): the group moments with the points posed by (R, t)."""
+    """The moments of :func:`group_moments` with the points posed by the frames (R, t), added into H (dof, 4, 4)."""
     for j in range(G.shape[0]):
         W = G[j, 0, 0]
         for c in range(4):
@@ -322,8 +322,8 @@ def sweep(chain, q, Gs, Gl, has_local, q_ref, obs, R, t):
 
 @_jit
 def sweeps(chain, q, P, kept, q_ref, obs, n, local, has_local, r, every, st, g, a, max_error):
-    """``PoseFitter._sweeps``: n sweeps, IRLS weights from the residuals every ``every``; ``r`` the residuals at q
-    (or an empty array).  Returns the residuals at the final q."""
+    """n downstream sweeps of :func:`sweep`, IRLS (Cauchy) weights from the residuals every ``every``; ``r`` the
+    residuals at q (or an empty array).  Returns the residuals at the final q."""
     dof = q.shape[0]
     m = P.shape[0]
     Gs = np.zeros((dof, 4, 4))
@@ -369,7 +369,7 @@ def estimate(chain, q_ref, P, valid, obs, n_sweeps, downstream, st, g, a, own_ua
 
 @_jit
 def _protect(cand, kept, r, st, min_keep):
-    """``PoseFitter._protect``: un-drop the best candidates of a link that would keep fewer than min_keep."""
+    """Un-drop the best candidates of a link that would keep fewer than min_keep points (the drop loop's guard)."""
     for j in range(st.shape[0] - 1):
         n_after = 0
         for i in range(st[j], st[j + 1]):

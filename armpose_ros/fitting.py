@@ -537,7 +537,7 @@ class PoseFitter:
 def warm_up(metadata_path=None) -> float:
     """Compile the fit's kernels (or load them from numba's cache) by fitting a model's home cloud in each mode.
 
-    The first fit in a fresh install compiles them, about 40 s on 2 GHz cores; later processes load them from the
+    The first fit in a fresh install compiles them (26-40 s measured on 2 cores); later processes load them from the
     cache in ``__pycache__`` in well under a second.  ``make`` runs this once after the set-up (``python -m
     armpose_ros.fitting``) and the node at its start, so no camera frame waits for the compiler.  ``metadata_path``:
     the model metadata JSON (default: the shipped model's).  Returns the seconds it took.

@@ -420,7 +420,7 @@ class EstimatorNode(Node):
 
     def _warm_up(self) -> None:
         """Before the first frame: the estimator's warm-up (compiling the fit on the first start after an install,
-        about 40 s; loading it from the cache after), reported on the pipeline status while it runs.  Images that
+        under a minute; loading it from the cache after), reported on the pipeline status while it runs.  Images that
         arrive meanwhile wait in the one-image slot, as when busy."""
         warm = getattr(self.estimator, "warm_up", None) if self.ready else None
         if not callable(warm):
@@ -708,8 +708,8 @@ class EstimatorNode(Node):
         if not self.ready:
             level, msg = Level.ERROR, f"not estimating: {self.setup_error}"
         elif self._warming:
-            level, msg = Level.STALE, ("starting: compiling the pose fit (on the first start after an install, "
-                                       "about 40 s on 2 GHz cores; cached after)")
+            level, msg = Level.STALE, ("starting: compiling the pose fit (once after an install, under a minute; "
+                                       "loaded from numba's cache after)")
         elif images_stale:
             topic = self._image_sub.topic_name
             level, msg = Level.STALE, (f"no image received yet on {topic}" if image_age is None
