@@ -1,16 +1,18 @@
 """One command from nothing to a shipped model: data, training, export, evaluation.
 
-    python -m training.pipeline                      # the shipped model (about 2 h on 2 cores)
+    python -m training.pipeline                      # the shipped model (2 h on 2 cores, by its clock)
     python -m training.pipeline --train-minutes 10 --count 5000 --fovea-count 3000 --fovea-minutes 5 \
         --out runs/small --name small                # a quick try
 
-Steps: render the training set (``training.datagen``, supersampled 2x), train the
-perspective generator for a fixed wall-time budget (``training.train``), export ONNX +
-metadata (``training.export``) into ``--model-dir``; then the wrist fovea's second stage
-(:mod:`armpose_ros.fovea`): render its data (``fovea.enabled``), train it for its own budget
+Steps: render the training set (``training.datagen``, supersampled 2x) and the wrist fovea's
+(:mod:`armpose_ros.fovea`, ``fovea.enabled``); train the perspective generator
+(``training.train``) for what is left of ``--total-minutes`` once the fovea's training budget and
+a reserve for loading, exports and calibration are set aside, and export ONNX + metadata
+(``training.export``) into ``--model-dir``; train the fovea's network for its own budget
 (``training.train_fovea``) and export it beside the first (``<name>_fovea.onnx``, added to the
 metadata); then the fit's calibration on fresh images (``training.calibrate``, into the
-metadata); finally the evaluation (``training.evaluate``) into ``--report-dir``.  The keypoints
+metadata).  That is the 2 hours; the evaluation (``training.evaluate``) into ``--report-dir``
+comes after them.  Both networks train with ``torch.compile`` (``--no-compile``: eager).  The keypoints
 are the committed vertex reduction (``models/keypoints_<tool>.json``, made by
 ``python -m training.reduction``).
 """
@@ -42,8 +44,14 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data/train_<tool>)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
-    p.add_argument("--train-minutes", type=float, default=58.0,
-                   help="first stage's training budget (the 2 h: 16 min + 58 min, fovea 10 min + 28 min, loading)")
+    p.add_argument("--total-minutes", type=float, default=118.0,
+                   help="wall-clock budget from the start to the calibrated model; the first stage trains for what "
+                        "is left after rendering both datasets, less --fovea-minutes and --reserve-minutes")
+    p.add_argument("--train-minutes", type=float, default=None,
+                   help="first stage's training budget (default: from --total-minutes)")
+    p.add_argument("--reserve-minutes", type=float, default=3.0,
+                   help="set aside for loading the fovea's data, both exports and the calibration (about 2 min)")
+    p.add_argument("--no-compile", action="store_true", help="train both networks eager, without torch.compile")
     p.add_argument("--name", default=None, help="model name (default: kr6r900sixx, or kr6r900sixx_<tool>)")
     p.add_argument("--model-dir", type=Path, default=SOURCE_ROOT / "models")
     p.add_argument("--report-dir", type=Path, default=None,
@@ -55,9 +63,9 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--head", default=None, choices=HEADS,
                    help="network head (default: training.network.NetConfig.head)")
-    p.add_argument("--fovea-count", type=int, default=100_000,
-                   help="fovea training images (100k: about 10 min to render); 0: no fovea stage")
-    p.add_argument("--fovea-minutes", type=float, default=28.0, help="training budget of the fovea's network")
+    p.add_argument("--fovea-count", type=int, default=60_000,
+                   help="fovea training images (60k: about 7 min to render); 0: no fovea stage")
+    p.add_argument("--fovea-minutes", type=float, default=20.0, help="training budget of the fovea's network")
     p.add_argument("--fovea-data", type=Path, default=None, help="fovea dataset folder (default: data/fovea_<tool>)")
     p.add_argument("--shadow-prob", type=float, default=0.0,
                    help="share of both stages' renders with cast shadows (at 256 shadow-map texels; a shadowed "
@@ -87,6 +95,7 @@ def main(argv=None):
     t_data = time.time() - t0
     if t_data < 60 and manifest.get("generation"):  # an existing dataset was reused: report how long it took
         t_data = float(manifest["generation"]["seconds"])
+    fovea = render_fovea(a) if a.fovea_count > 0 else None
 
     images, q, info = load_training_arrays(data)
     kp_path = SOURCE_ROOT / "models" / f"keypoints_{a.tool}.json"
@@ -94,7 +103,15 @@ def main(argv=None):
     if a.head:
         net_cfg = replace(net_cfg, head=a.head)
     targets = compute_targets(model, T_V, P_initial, labels, q)
-    cfg = TrainConfig(seed=a.seed, time_budget_min=a.train_minutes)
+    train_minutes = a.train_minutes
+    if train_minutes is None:
+        spent = (time.time() - t0) / 60
+        train_minutes = a.total_minutes - spent - (a.fovea_minutes if fovea else 0.0) - a.reserve_minutes
+        print(f"{spent:.1f} of {a.total_minutes:.0f} min spent on data: the first stage trains {train_minutes:.1f} min")
+        if train_minutes < 1:
+            raise SystemExit(f"--total-minutes {a.total_minutes} leaves the first stage {train_minutes:.1f} min "
+                             "of training: give more minutes or fewer images")
+    cfg = TrainConfig(seed=a.seed, time_budget_min=train_minutes, compile=not a.no_compile)
     t1 = time.time()
     lab = load_labels(data)
     uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
@@ -119,8 +136,8 @@ def main(argv=None):
     torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict()}, run / f"{name}.pt")
     print(f"exported {onnx_path} ({onnx_path.stat().st_size / 1e6:.1f} MB); data {t_data / 60:.1f} min, "
           f"training {t_train / 60:.1f} min")
-    if a.fovea_count > 0:
-        fovea_stage(a, md, run, name, data_seconds=t_data, train_seconds=t_train)
+    if fovea:
+        fovea_stage(a, md, run, name, fovea, data_seconds=t_data, train_seconds=t_train)
     if a.calib_images > 0:  # the confidence the node publishes, measured on the model's own errors
         from .calibrate import calibrate
 
@@ -128,6 +145,8 @@ def main(argv=None):
         cal = calibrate(onnx_path, a.calib_images)
         print(f"calibrated on {a.calib_images} fresh images in {time.time() - t2:.0f} s: sigma_q scale "
               f"{[round(v, 2) for v in cal.sigma_scale['refine']]} (refine)")
+    print(f"the calibrated model took {(time.time() - t0) / 60:.1f} min from the start "
+          f"(budget {a.total_minutes:.0f} min)")
     if not a.skip_eval:
         from .evaluate import evaluate, markdown
 
@@ -142,18 +161,16 @@ def lights_overrides(a) -> dict:
     return {"lights": {"shadow_prob": a.shadow_prob, "shadow_size": 256}} if a.shadow_prob > 0 else {}
 
 
-def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds: float) -> None:
-    """Render the fovea's data, train its network and export it beside the main model (updating the metadata)."""
-    import torch
+FOVEA_SIZE = 96
 
+
+def render_fovea(a) -> tuple[Path, dict, float]:
+    """Render the fovea's training data (it needs no first stage: the anchor's error is drawn, not measured):
+    (folder, manifest, seconds)."""
     from .datagen import generate
-    from .export import export_fovea
-    from .train import TrainConfig
-    from .train_fovea import fovea_net_config, prepare_data
-    from .train_fovea import train as train_fovea
 
     fdata = a.fovea_data or SOURCE_ROOT / "data" / f"fovea_{a.tool}"
-    size = 96
+    size = FOVEA_SIZE
     t0 = time.time()
     manifest = generate(fdata, a.fovea_count, seed=a.seed, workers=a.workers, resume=True,
                         overrides={"render": {"tool": a.tool, "supersample": 2, "width": size, "height": size},
@@ -162,10 +179,24 @@ def fovea_stage(a, md, run: Path, name: str, data_seconds: float, train_seconds:
     t_data = time.time() - t0
     if t_data < 60 and manifest.get("generation"):
         t_data = float(manifest["generation"]["seconds"])
+    return fdata, manifest, t_data
+
+
+def fovea_stage(a, md, run: Path, name: str, fovea: tuple[Path, dict, float], data_seconds: float,
+                train_seconds: float) -> None:
+    """Train the fovea's network on its rendered data and export it beside the main model (updating the metadata)."""
+    import torch
+
+    from .export import export_fovea
+    from .train import TrainConfig
+    from .train_fovea import fovea_net_config, prepare_data
+    from .train_fovea import train as train_fovea
+
+    fdata, manifest, t_data = fovea
     kp_path = SOURCE_ROOT / "models" / f"keypoints_{a.tool}.json"
     images, tgt, R, z0, spec, sel = prepare_data(fdata, kp_path)
     net_cfg = fovea_net_config(spec, len(sel))
-    cfg = TrainConfig(seed=a.seed, time_budget_min=a.fovea_minutes)
+    cfg = TrainConfig(seed=a.seed, time_budget_min=a.fovea_minutes, compile=not a.no_compile)
     t1 = time.time()
     frun = run / "fovea"
     net = train_fovea(images, tgt, R, z0, spec, net_cfg, cfg, frun)

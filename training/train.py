@@ -105,6 +105,10 @@ class TrainConfig:
     # normalized to mean 1); 0 = plain mean.  The joint errors are a heavy tail of whole links read wrong.
     hard_weight: float = 0.0
     precision: str = field(default_factory=default_precision)  # bf16 autocast or fp32, see default_precision
+    # torch.compile the training step's forward (and so its backward): 15 % more images a second on the shipped
+    # network here (173 vs 150 img/s at batch 64, bf16), for about 30 s of compiling at the first step.  Off by
+    # default so short runs and tests stay eager; the pipeline and the training commands turn it on.
+    compile: bool = False
 
 
 def compute_targets(model, T_V, P_initial, labels, q, chunk=2048) -> np.ndarray:
@@ -140,6 +144,23 @@ def augment(x: torch.Tensor, g: torch.Generator, shift_px: float = 0.0, scale: f
         x[b, :, y0:y0 + h, x0:x0 + w] = r(3, 1, 1)
     x = x + torch.randn(x.shape, generator=g) * (0.03 * r(B, 1, 1, 1))
     return x.clamp_(0, 1)
+
+
+def compiled(fn, enabled: bool, log=print):
+    """``fn`` through ``torch.compile`` when ``enabled`` and inductor can build its CPU code (it needs a C++
+    compiler: ``$CXX``, g++ or clang++); else ``fn`` itself, saying why.  ``ARMPOSE_TRAIN_COMPILE=0`` turns it off."""
+    import os
+    import shutil
+
+    if not enabled:
+        return fn
+    if os.environ.get("ARMPOSE_TRAIN_COMPILE", "").strip() == "0":
+        log("torch.compile off (ARMPOSE_TRAIN_COMPILE=0): training eager")
+        return fn
+    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("clang++")):
+        log("torch.compile off: no C++ compiler ($CXX, g++ or clang++) for inductor's CPU code; training eager")
+        return fn
+    return torch.compile(fn)
 
 
 def to_input(images_u8: torch.Tensor) -> torch.Tensor:
@@ -284,6 +305,9 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val images; "
         f"{steps_per_epoch} steps per epoch; {cfg.precision}")
     g, done = run.g, False
+    with_logits = uvt is not None and hasattr(net, "forward_with_logits")
+    step_fn = compiled(net.forward_with_logits if with_logits else net.forward_normalized if
+                       isinstance(net, PerspectiveGenerator) else net, cfg.compile, log)
     for epoch in range(run.start_epoch, run.max_epochs):
         net.train()
         order = torch.from_numpy(rng.permutation(train_idx))
@@ -297,14 +321,17 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
             y = tgt[b]
             frac = run.fraction()
             w_hm = cfg.heatmap_weight * max(0.0, 1.0 - frac)
-            if uvt is not None and w_hm > 0 and hasattr(net, "forward_with_logits"):
+            if with_logits:
                 with autocast(cfg.precision):
-                    pred, logits = net.forward_with_logits(normalize(x))
-                ce = net.heatmap_loss(logits, uvt[b])
-                loss = point_loss(pred, y, cfg.hard_weight) + w_hm * ce
-            else:
-                pred = predict(net, normalize(x), cfg.precision)
+                    pred, logits = step_fn(normalize(x))
                 loss = point_loss(pred, y, cfg.hard_weight)  # metres; L1 beyond 1 cm
+                if w_hm > 0:
+                    loss = loss + w_hm * net.heatmap_loss(logits, uvt[b])
+            else:
+                with autocast(cfg.precision):
+                    out = step_fn(normalize(x)).float()
+                pred = out * net.out_std + net.out_mean if isinstance(net, PerspectiveGenerator) else out
+                loss = point_loss(pred, y, cfg.hard_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             run.sched.apply(opt, frac)
@@ -444,6 +471,7 @@ def main(argv=None):
                    help="start from this checkpoint's weights (best.pt or <name>.pt) with a fresh schedule")
     p.add_argument("--hard-weight", type=float, default=TrainConfig.hard_weight,
                    help="weight each image's loss by (loss / batch mean) ** this (0: plain mean)")
+    p.add_argument("--no-compile", action="store_true", help="train eager, without torch.compile")
     a = p.parse_args(argv)
     images, q, info = load_training_arrays(a.data)
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
@@ -451,7 +479,7 @@ def main(argv=None):
     from dataclasses import replace
     net_cfg = replace(net_cfg, head=a.head)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
-                      time_budget_min=a.time_budget_min, hard_weight=a.hard_weight)
+                      time_budget_min=a.time_budget_min, hard_weight=a.hard_weight, compile=not a.no_compile)
     t = time.time()
     lab = load_labels(a.data)
     uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])

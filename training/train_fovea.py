@@ -30,6 +30,7 @@ from .train import (
     TrainConfig,
     augment,
     autocast,
+    compiled,
     load_training_arrays,
     normalize,
     reexec_with_malloc_env,
@@ -126,6 +127,7 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
     log(f"{count_parameters(net) / 1e6:.2f} M parameters; {len(train_idx)} train / {n_val} val fovea images; "
         f"{net_cfg.n_points} keypoints; {steps_per_epoch} steps per epoch")
     g, done = run.g, False
+    step_fn = compiled(net.forward_with_logits, cfg.compile, log)
     for epoch in range(run.start_epoch, run.max_epochs):
         net.train()
         order = torch.from_numpy(rng.permutation(train_idx))
@@ -138,7 +140,7 @@ def train(images, targets, R, z0, spec: FoveaSpec, net_cfg: NetConfig, cfg: Trai
                 x = augment(x, g)
             y = tgt[b]
             with autocast(cfg.precision):
-                pred, logits = net.forward_with_logits(normalize(x))
+                pred, logits = step_fn(normalize(x))
             ce = net.heatmap_loss(logits, y[..., :2])
             ld = F.smooth_l1_loss(pred[..., 2] * 100, y[..., 2] * 100, beta=0.5)  # cm
             loss = ce + DEPTH_WEIGHT * ld
@@ -228,12 +230,13 @@ def main(argv=None):
     p.add_argument("--init", type=Path, help="start from this checkpoint's weights (best.pt or <name>_fovea.pt) "
                    "with a fresh schedule")
     p.add_argument("--stride", type=int, default=8, choices=(4, 8), help="feature stride of the coordinate head")
+    p.add_argument("--no-compile", action="store_true", help="train eager, without torch.compile")
     a = p.parse_args(argv)
     t = time.time()
     images, tgt, R, z0, spec, sel = prepare_data(a.data, a.keypoints)
     net_cfg = fovea_net_config(spec, len(sel), a.stride)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
-                      time_budget_min=a.time_budget_min)
+                      time_budget_min=a.time_budget_min, compile=not a.no_compile)
     train(images, tgt, R, z0, spec, net_cfg, cfg, a.out, resume=a.resume, init=a.init)
     (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
                                                        "net": net_cfg.to_dict(), "fovea": spec.to_dict(),
