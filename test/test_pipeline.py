@@ -14,8 +14,8 @@ def test_pipeline_trains_exports_and_records_its_shadows(tmp_path, monkeypatch):
     models = tmp_path / "models"
     main(["--count", "80", "--train-minutes", "0.05", "--fovea-count", "80", "--fovea-minutes", "0.02",
           "--calib-images", "0", "--skip-eval", "--workers", "1", "--shadow-prob", "0.5", "--name", "tiny",
-          "--data", str(tmp_path / "data"), "--fovea-data", str(tmp_path / "fovea"), "--out", str(tmp_path / "run"),
-          "--model-dir", str(models)])
+          "--no-compile", "--data", str(tmp_path / "data"), "--fovea-data", str(tmp_path / "fovea"),
+          "--out", str(tmp_path / "run"), "--model-dir", str(models)])
     for d in ("data", "fovea"):  # both stages' renders were made with the shadows asked for
         lights = json.loads((tmp_path / d / "manifest.json").read_text())["config"]["lights"]
         assert (lights["shadow_prob"], lights["shadow_size"]) == (0.5, 256)
@@ -32,3 +32,16 @@ def test_fewer_images_than_a_batch_is_a_clear_error(tmp_path):
     net = torch.nn.Linear(2, 2)
     with pytest.raises(ValueError, match="7 training images are fewer than one batch of 64"):
         Run.start(net, torch.optim.SGD(net.parameters(), lr=0.1), TrainConfig(batch=64), tmp_path, 7, False)
+
+
+def test_a_total_budget_too_small_for_the_first_stage_is_a_clear_error(tmp_path, monkeypatch):
+    """Without --train-minutes the first stage trains what --total-minutes leaves after the data, the fovea's
+    budget and the reserve; nothing left stops the command before training, saying so."""
+    from training.pipeline import main
+
+    monkeypatch.setenv("ARMPOSE_NO_REEXEC", "1")
+    with pytest.raises(SystemExit, match="leaves the first stage .* min of training"):
+        main(["--count", "20", "--total-minutes", "3", "--fovea-count", "0", "--calib-images", "0", "--skip-eval",
+              "--workers", "1", "--name", "tiny", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"),
+              "--model-dir", str(tmp_path / "models")])
+    assert not (tmp_path / "models").exists()  # nothing trained, nothing exported

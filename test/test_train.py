@@ -232,3 +232,60 @@ def test_training_precision_follows_the_cpu(monkeypatch):
     with pytest.raises(ValueError, match="precision"):
         autocast("fp16")
     assert set(PRECISIONS) == {"bf16", "fp32"}
+
+
+def test_compiled_step_matches_eager_and_trains(tiny_data, tmp_path):
+    """torch.compile'd forward gives the eager network's clouds and logits, and a compiled training run keeps the
+    plain module's weights (the checkpoint loads into an uncompiled network)."""
+    import torch
+
+    from training.network import NetConfig, build_network
+    from training.train import (
+        TrainConfig,
+        compiled,
+        compute_targets,
+        image_targets,
+        lift_geometry,
+        load_labels,
+        load_training_arrays,
+        normalize,
+        setup_targets,
+        to_input,
+        train,
+    )
+
+    images, q, info = load_training_arrays(tiny_data)
+    _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
+    targets = compute_targets(model, T_V, P_initial[:20], labels[:20], q)
+    net_cfg = NetConfig(input_size=64, n_points=20, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8,
+                        head="coord", decoder_channels=16)
+    geometry = lift_geometry(info, T_V, targets)
+    lab = load_labels(tiny_data)
+    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    cfg = TrainConfig(epochs=1, batch=16, lr=3e-3, val_fraction=0.2, compile=True, precision="fp32")
+    net = train(images, targets, net_cfg, cfg, tmp_path, log=lambda *a: None, geometry=geometry, uv_targets=uv)
+    assert next(csv.DictReader((tmp_path / "log.csv").open()))["val_error_mm"]
+    plain = build_network(net_cfg, geometry, torch.zeros(4, 20, 3), torch.ones(4, 20, 3))
+    plain.load_state_dict(torch.load(tmp_path / "best.pt", weights_only=False)["net"])  # no _orig_mod. prefix
+    x = normalize(to_input(torch.from_numpy(images[:4])))
+    with torch.no_grad():
+        pred_e, (lx_e, _ly) = net.eval().forward_with_logits(x)
+        pred_c, (lx_c, _ly) = compiled(net.forward_with_logits, True)(x)
+    torch.testing.assert_close(pred_c, pred_e, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(lx_c, lx_e, atol=1e-4, rtol=1e-4)
+
+
+def test_compiled_falls_back_to_eager_and_says_why(monkeypatch):
+    import shutil
+
+    from training.train import compiled
+
+    fn = lambda x: x  # noqa: E731
+    said = []
+    assert compiled(fn, False, said.append) is fn and said == []
+    monkeypatch.setenv("ARMPOSE_TRAIN_COMPILE", "0")
+    assert compiled(fn, True, said.append) is fn and "ARMPOSE_TRAIN_COMPILE=0" in said[-1]
+    monkeypatch.delenv("ARMPOSE_TRAIN_COMPILE")
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    assert compiled(fn, True, said.append) is fn and "no C++ compiler" in said[-1]
