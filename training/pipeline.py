@@ -50,7 +50,7 @@ def main(argv=None):
     p.add_argument("--train-minutes", type=float, default=None,
                    help="first stage's training budget (default: from --total-minutes)")
     p.add_argument("--reserve-minutes", type=float, default=3.0,
-                   help="set aside for loading the fovea's data, both exports and the calibration (about 2 min)")
+                   help="set aside for loading the fovea's data, both exports and the calibration (0.6 min in run s18)")
     p.add_argument("--no-compile", action="store_true", help="train both networks eager, without torch.compile")
     p.add_argument("--name", default=None, help="model name (default: kr6r900sixx, or kr6r900sixx_<tool>)")
     p.add_argument("--model-dir", type=Path, default=SOURCE_ROOT / "models")
