@@ -174,12 +174,17 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
     return (x - m) / s
 
 
-def predict(net, x: torch.Tensor, precision: str | None = None) -> torch.Tensor:
-    """Clouds in metres (float32) from a normalized batch, the network body in ``precision``."""
+def body(net):
+    """The network's forward up to its output scaling (the regression head's normalized clouds; else the clouds)."""
+    return net.forward_normalized if isinstance(net, PerspectiveGenerator) else net
+
+
+def predict(net, x: torch.Tensor, precision: str | None = None, forward=None) -> torch.Tensor:
+    """Clouds in metres (float32) from a normalized batch, the network body (``forward``, default
+    :func:`body`: e.g. its compiled form) in ``precision``."""
     with autocast(precision):
-        if isinstance(net, PerspectiveGenerator):
-            return net.forward_normalized(x).float() * net.out_std + net.out_mean
-        return net(x).float()
+        out = (forward or body(net))(x).float()
+    return out * net.out_std + net.out_mean if isinstance(net, PerspectiveGenerator) else out
 
 
 def lift_geometry(info: dict, T_V: np.ndarray, targets: np.ndarray) -> LiftGeometry:
@@ -306,8 +311,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
         f"{steps_per_epoch} steps per epoch; {cfg.precision}")
     g, done = run.g, False
     with_logits = uvt is not None and hasattr(net, "forward_with_logits")
-    step_fn = compiled(net.forward_with_logits if with_logits else net.forward_normalized if
-                       isinstance(net, PerspectiveGenerator) else net, cfg.compile, log)
+    step_fn = compiled(net.forward_with_logits if with_logits else body(net), cfg.compile, log)
     for epoch in range(run.start_epoch, run.max_epochs):
         net.train()
         order = torch.from_numpy(rng.permutation(train_idx))
@@ -328,9 +332,7 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
                 if w_hm > 0:
                     loss = loss + w_hm * net.heatmap_loss(logits, uvt[b])
             else:
-                with autocast(cfg.precision):
-                    out = step_fn(normalize(x)).float()
-                pred = out * net.out_std + net.out_mean if isinstance(net, PerspectiveGenerator) else out
+                pred = predict(net, normalize(x), cfg.precision, step_fn)
                 loss = point_loss(pred, y, cfg.hard_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
