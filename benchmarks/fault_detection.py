@@ -46,7 +46,7 @@ def run(args) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from armpose_ros.replay import copy_bag
     from armpose_ros.score import score
-    from training.bagrun import benchmark_model_and_out, run_session
+    from training.bagrun import benchmark_model_and_out, recorded_otherwise, run_session, stale_recording
     from training.scenario import build_bag, load_scenario
 
     model, out = benchmark_model_and_out(args.estimator, args.model, args.out, RESULTS)
@@ -73,6 +73,7 @@ def run(args) -> int:
     print(f"fault_detection: {len(scen)} bags, {total / 60:.1f} min, {n_faults} faults; work folder {work}",
           flush=True)
     domain = random.SystemRandom().randint(1, 100)
+    params = {"diagnostics_period_s": 0.5, "onnx_threads": args.onnx_threads}
     pairs = []
     n_kept = 0
     t0 = time.time()
@@ -83,6 +84,13 @@ def run(args) -> int:
         rec = work / "recordings" / sc.name
         done = (rec / "session.json").is_file() and (truth / "metadata.yaml").is_file() and \
             json.loads((truth / "faults.json").read_text()).get("scenario_hash") == sc.hash()
+        if done and not args.restart:  # kept only if made as this run would make it
+            stale = stale_recording(rec) or recorded_otherwise(rec, args.estimator, model, params,
+                                                               not args.node_process)
+            if stale:
+                print(f"[{i + 1}/{len(scen)}] {sc.name}: the earlier replay is stale ({stale}): replaying",
+                      flush=True)
+                done = False
         if done and not args.restart:
             print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
             pairs.append((truth, rec))
@@ -100,7 +108,7 @@ def run(args) -> int:
         t = time.time()
         res = run_session(bag, rec, estimator=args.estimator, model_path=model if args.estimator == "model" else None,
                           domain_id=domain, rate=1.0, settle_s=1.5, in_process=not args.node_process,
-                          params={"diagnostics_period_s": 0.5, "onnx_threads": args.onnx_threads})
+                          params=params)
         copy_bag(bag, truth)
         if not args.keep_bags:
             shutil.rmtree(bag)

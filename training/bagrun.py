@@ -19,6 +19,7 @@ confidence for the joints an occlusion hides: it checks the harness, never the m
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import signal
@@ -90,6 +91,66 @@ class OracleEstimator:
 
 def shipped_model() -> Path:
     return data_file("models", "kr6r900sixx.onnx")
+
+
+def model_fingerprint(model) -> str:
+    """sha256 over a model's files: the ONNX, its metadata and the fovea the metadata names.  Shipping a new model
+    keeps the path, so what was made with the old files (a replay, cached estimates) is known stale by this."""
+    model = Path(model)
+    meta = model.with_suffix(".json")
+    files = [model, meta]
+    try:
+        fovea = (json.loads(meta.read_text()).get("fovea") or {}).get("file")
+    except (OSError, ValueError):
+        fovea = None
+    if fovea:
+        files.append(model.parent / fovea)
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes() if f.is_file() else b"<missing>")
+    return h.hexdigest()
+
+
+def replay_fingerprint(estimator: str, model, params: dict) -> str:
+    """What decides a replay's outcome besides the bag: the estimator, the model's files, the camera config and the
+    node's parameters (its defaults with ``params`` over them; the per-session ``hardware_id`` left out)."""
+    from armpose_ros.ros.estimator_node import PARAMETERS
+
+    effective = {k: v[0] for k, v in PARAMETERS.items()} | {k: v for k, v in params.items() if k != "hardware_id"}
+    effective.pop("hardware_id", None)
+    d = {"estimator": estimator, "model": model_fingerprint(model) if estimator == "model" else None,
+         "camera": hashlib.sha256(data_file("config", "camera.yaml").read_bytes()).hexdigest(), "params": effective}
+    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def stale_recording(recording) -> str | None:
+    """None when ``recording`` (a Session's folder) was made with the model files, camera config and node parameter
+    defaults there are now; else why it is stale."""
+    f = Path(recording) / "session.json"
+    if not f.is_file():
+        return "no session.json"
+    s = json.loads(f.read_text())
+    if "fingerprint" not in s:
+        return "recorded before recordings carried a fingerprint of the model and settings"
+    if replay_fingerprint(s.get("estimator"), s.get("model_path"), s.get("params", {})) != s["fingerprint"]:
+        return "recorded with another model, camera config or node parameter defaults"
+    return None
+
+
+def recorded_otherwise(recording, estimator: str, model, params: dict, in_process: bool) -> str | None:
+    """None when ``recording`` was made with this estimator, model path, node parameters and node placement."""
+    s = json.loads((Path(recording) / "session.json").read_text())
+    if s.get("estimator") != estimator:
+        return f"estimator {s.get('estimator')}, not {estimator}"
+    if estimator == "model" and Path(s.get("model_path") or "") != Path(model):
+        return f"model {s.get('model_path')}, not {model}"
+    changed = sorted(k for k, v in params.items() if s.get("params", {}).get(k) != v)
+    if changed:
+        return "other node parameters: " + ", ".join(changed)
+    if bool(s.get("in_process")) != bool(in_process):
+        return "the node " + ("in-process" if s.get("in_process") else "a child process") + " then"
+    return None
 
 
 def benchmark_model_and_out(estimator: str, model, out, results: Path) -> tuple[Path, Path]:
@@ -346,6 +407,7 @@ class Session:
              "in_process": self.in_process, "published": res.published, "recorded": res.recorded,
              "wall_s": round(res.wall_s, 3), "max_lateness_s": round(res.max_lateness_s, 4),
              "node_counts": res.node_counts, "params": {k: v for k, v in self.params.items()}}
+        d["fingerprint"] = replay_fingerprint(self.kind, d["model_path"], d["params"])
         (self.recording / "session.json").write_text(json.dumps(d, indent=1, default=str))
 
     # --- tear-down ----------------------------------------------------------------------------

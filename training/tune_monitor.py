@@ -74,10 +74,13 @@ _ESTIMATORS: dict = {}
 
 def estimate_bag(bag: Path, model: Path, cache: Path, threads: int = 2) -> dict:
     """Per-frame estimates of a bag's images, as the node makes them (tracking on); cached."""
+    from training.bagrun import model_fingerprint
+
     f = cache / f"{bag.name}.npz"
+    sha = model_fingerprint(model)  # the same path may hold another model since (a new one shipped)
     if f.is_file():
         d = np.load(f)
-        if str(d["model"]) == str(model):
+        if str(d["model"]) == str(model) and "model_sha256" in d.files and str(d["model_sha256"]) == sha:
             return {k: d[k] for k in ("stamp", "q", "confidence")}
     from armpose_ros.estimator import Estimator
     from armpose_ros.image_decode import decode_msg
@@ -99,7 +102,7 @@ def estimate_bag(bag: Path, model: Path, cache: Path, threads: int = 2) -> dict:
         C.append(e.confidence)
     out = {"stamp": np.array(S), "q": np.array(Q), "confidence": np.array(C)}
     cache.mkdir(parents=True, exist_ok=True)
-    np.savez(f, model=str(model), **out)
+    np.savez(f, model=str(model), model_sha256=sha, **out)
     return out
 
 

@@ -1,0 +1,59 @@
+"""A replay or an estimate cache made with other model files (same path) or settings is known stale."""
+import json
+
+from training.bagrun import model_fingerprint, recorded_otherwise, replay_fingerprint, stale_recording
+
+
+def fake_model(folder, onnx=b"graph", fovea=b"second stage"):
+    folder.mkdir(parents=True, exist_ok=True)
+    m = folder / "m.onnx"
+    m.write_bytes(onnx)
+    m.with_suffix(".json").write_text(json.dumps({"fovea": {"file": "m_fovea.onnx"}}))
+    (folder / "m_fovea.onnx").write_bytes(fovea)
+    return m
+
+
+def test_model_fingerprint_follows_every_file_of_the_model(tmp_path):
+    m = fake_model(tmp_path / "a")
+    same = fake_model(tmp_path / "b")
+    assert model_fingerprint(m) == model_fingerprint(same)  # the content, not the folder
+    assert model_fingerprint(fake_model(tmp_path / "c", onnx=b"graph 2")) != model_fingerprint(m)
+    assert model_fingerprint(fake_model(tmp_path / "d", fovea=b"fovea 2")) != model_fingerprint(m)
+    meta = fake_model(tmp_path / "e")
+    meta.with_suffix(".json").write_text(json.dumps({"fovea": {"file": "m_fovea.onnx"}, "x": 1}))
+    assert model_fingerprint(meta) != model_fingerprint(m)
+
+
+def write_session(rec, model, params, **extra):
+    rec.mkdir(parents=True, exist_ok=True)
+    d = {"estimator": "model", "model_path": str(model), "in_process": True, "params": params, **extra}
+    d["fingerprint"] = replay_fingerprint("model", model, params)
+    (rec / "session.json").write_text(json.dumps(d))
+    return rec
+
+
+def test_a_recording_goes_stale_when_the_model_at_its_path_changes(tmp_path):
+    m = fake_model(tmp_path / "model")
+    params = {"hardware_id": "hw_1", "diagnostics_period_s": 0.5, "onnx_threads": 2, "model_path": str(m)}
+    rec = write_session(tmp_path / "rec", m, params)
+    assert stale_recording(rec) is None
+    # the per-session hardware id does not count; a parameter does
+    assert replay_fingerprint("model", m, {**params, "hardware_id": "hw_2"}) == replay_fingerprint("model", m, params)
+    assert replay_fingerprint("model", m, {**params, "persistence_s": 0.1}) != replay_fingerprint("model", m, params)
+    m.write_bytes(b"a new model shipped at the same path")
+    assert "another model" in stale_recording(rec)
+    old = json.loads((rec / "session.json").read_text())
+    del old["fingerprint"]
+    (rec / "session.json").write_text(json.dumps(old))
+    assert "before recordings carried a fingerprint" in stale_recording(rec)
+    assert stale_recording(tmp_path / "nothing") == "no session.json"
+
+
+def test_a_recording_made_otherwise_is_not_kept(tmp_path):
+    m = fake_model(tmp_path / "model")
+    rec = write_session(tmp_path / "rec", m, {"diagnostics_period_s": 0.5, "onnx_threads": 2})
+    assert recorded_otherwise(rec, "model", m, {"diagnostics_period_s": 0.5, "onnx_threads": 2}, True) is None
+    assert "onnx_threads" in recorded_otherwise(rec, "model", m, {"onnx_threads": 1}, True)
+    assert "not oracle" in recorded_otherwise(rec, "oracle", None, {}, True)
+    assert "not " in recorded_otherwise(rec, "model", tmp_path / "other.onnx", {}, True)
+    assert "in-process" in recorded_otherwise(rec, "model", m, {}, False)
