@@ -97,3 +97,13 @@ def test_model_card_names_the_shadow_limit_only_when_shadows_hurt():
     assert "had none" in line and "10.0 / 7.6 / 12.6 to 30.7 / 20.6 / 29.3" in line
     assert "25%" in _shadow_limit(sh([10.0, 7.6, 12.6], [30.7, 20.6, 29.3], seen=0.25))[0]
     assert _shadow_limit(sh([10.0, 7.6, 12.6], [11.0, 8.0, 30.0])) == []  # joints 1-2 hold: no limit to name
+
+
+def test_model_card_counts_a_partial_last_epoch_and_rounds_the_budget():
+    from training.model_card import epochs_text, minutes
+
+    rows = [{"epoch_s": "700"}, {"epoch_s": "720"}, {"epoch_s": "710"}, {"epoch_s": "284"}]
+    assert epochs_text(rows) == "3.4 epochs"  # the last one ran 284 s of a 710 s epoch
+    assert epochs_text(rows[:3]) == "3 epochs"
+    assert epochs_text([{"epoch_s": "700"}]) == "1 epoch" and epochs_text([]) == "0 epochs"
+    assert minutes(78.42608050902685) == "78.4" and minutes(None) == "?"

@@ -63,7 +63,7 @@ def fovea_training(fv: dict | None) -> list[str]:
             f"{fv.get('images')} fovea renders (seed {fv.get('seed')}; {fv.get('data_seconds', 0) / 60:.1f} min to "
             f"render) whose anchors carry the first stage's error (std {an.get('anchor_noise_m')} m, "
             f"{100 * an.get('outlier_prob', 0):.0f} % with {an.get('outlier_noise_m')} m); "
-            f"{fv.get('train_seconds', 0) / 60:.1f} min (budget {tc.get('time_budget_min')} min)."]
+            f"{fv.get('train_seconds', 0) / 60:.1f} min (budget {minutes(tc.get('time_budget_min'))} min)."]
 
 
 def rewrite_lines(model: Path, md: ModelMetadata) -> list[str]:
@@ -101,6 +101,26 @@ def calibration_lines(md: ModelMetadata) -> list[str]:
     return [f"- Confidence calibrated on {c.images} fresh renders (seed {c.seed}, `python -m training.calibrate`): "
             "the fit's sigma_q times " + ", ".join(f"{v:.2f}" for v in c.sigma_scale.get("refine", ()))
             + " (joints 1-6, refine mode)."]
+
+
+def minutes(v) -> str:
+    """A budget in minutes as the card prints it: one decimal (the pipeline derives it from a total)."""
+    return "?" if v is None else f"{float(v):.1f}"
+
+
+def epochs_text(rows) -> str:
+    """Epochs trained: whole ones, or with the last partial one as a fraction (its time over a full epoch's)."""
+    if not rows:
+        return "0 epochs"
+    if len(rows) == 1:
+        return "1 epoch"
+    try:
+        full = float(np.median([float(r["epoch_s"]) for r in rows[:-1]]))
+        last = float(rows[-1]["epoch_s"])
+    except (KeyError, ValueError):
+        return f"{len(rows)} epochs"
+    n = len(rows) - 1 + min(1.0, last / full) if full > 0 else len(rows)
+    return f"{n:.1f} epochs" if abs(n - round(n)) > 0.05 else f"{round(n)} epochs"
 
 
 def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = None) -> str:
@@ -144,10 +164,10 @@ def card(model: Path, run: Path | None, evaluation: Path, notes: Path | None = N
         f"{net.get('blocks')}, " + head_text(net),
         f"- `python -m training.pipeline` (seed {tr.get('seed', '?')}); AdamW, batch "
         f"{tr.get('train_config', {}).get('batch', '?')}, peak lr {tr.get('train_config', {}).get('lr', '?')}, warm-up "
-        f"+ cosine over a wall-time budget of {tr.get('train_config', {}).get('time_budget_min', '?')} min; "
+        f"+ cosine over a wall-time budget of {minutes(tr.get('train_config', {}).get('time_budget_min'))} min; "
         + ("fp32" if tr.get("train_config", {}).get("precision") == "fp32" else "bf16 autocast")  # older runs: bf16
         + ", channels_last, 2 threads, CPU only.",
-        f"- Training time: {tr.get('train_seconds', 0) / 60:.1f} min ({len(rows)} epochs)"
+        f"- Training time: {tr.get('train_seconds', 0) / 60:.1f} min ({epochs_text(rows)})"
         + (f"; final validation mean point error {float(rows[-1]['val_error_mm']):.1f} mm." if rows else "."),
         *fovea_training(tr.get("fovea")),
         f"- Code version: {tr.get('code_version', {})}",
