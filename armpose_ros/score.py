@@ -529,6 +529,10 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
     L.append(f"Estimator: **{s.get('estimator') or '?'}**" + (f" ({s['model_path']})" if s.get("model_path") else "")
              + f"; {len(s['bags'])} bag(s), {s['total_duration_min']:.1f} min replayed, {s['healthy_min']:.1f} min "
              f"healthy, {s['faults_total']} faults.")
+    over = (s.get("run") or {}).get("overrides")
+    if over:  # a candidate setting, not the node's defaults: say which
+        L += ["", f"Node parameters over the defaults ({s['run'].get('params_file')}): "
+              + "; ".join(f"`{k}` {v}" for k, v in over.items()) + "."]
     L += ["", "## Acceptance", "", "| criterion | result | |", "|---|---|---|"]
     for k, c in s["criteria"].items():
         detail = ", ".join(f"{a}: {b}" for a, b in c.items() if a not in ("pass", "missed"))

@@ -41,6 +41,24 @@ RESULTS = ROOT / "benchmarks" / "results"
 from training.scenario import KINDS, plan  # noqa: E402  (the run's plan)
 
 
+def params_file_overrides(path) -> dict:
+    """The estimator node's parameters in a ROS parameters YAML (``armpose_estimator: ros__parameters:``), checked
+    against the node's declared names so a typo does not silently benchmark the defaults."""
+    import yaml
+
+    from armpose_ros.ros.estimator_node import PARAMETERS
+
+    try:
+        d = yaml.safe_load(Path(path).read_text()) or {}
+        p = dict(d["armpose_estimator"]["ros__parameters"])
+    except (OSError, KeyError, TypeError, yaml.YAMLError) as e:
+        sys.exit(f"--params-file {path}: not a parameters file for armpose_estimator ({type(e).__name__}: {e})")
+    unknown = sorted(set(p) - set(PARAMETERS))
+    if unknown:
+        sys.exit(f"--params-file {path}: the estimator node has no parameter(s) {', '.join(unknown)}")
+    return p
+
+
 def run(args) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -50,6 +68,9 @@ def run(args) -> int:
     from training.scenario import build_bag, load_scenario
 
     model, out = benchmark_model_and_out(args.estimator, args.model, args.out, RESULTS)
+    overrides = params_file_overrides(args.params_file) if args.params_file else {}
+    if overrides and out.resolve() == RESULTS.resolve():
+        sys.exit("--params-file needs --out: benchmarks/results holds the node's default settings' figures")
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     if args.quick:
@@ -73,7 +94,7 @@ def run(args) -> int:
     print(f"fault_detection: {len(scen)} bags, {total / 60:.1f} min, {n_faults} faults; work folder {work}",
           flush=True)
     domain = random.SystemRandom().randint(1, 100)
-    params = {"diagnostics_period_s": 0.5, "onnx_threads": args.onnx_threads}
+    params = {**overrides, "diagnostics_period_s": 0.5, "onnx_threads": args.onnx_threads}
     pairs = []
     n_kept = 0
     t0 = time.time()
@@ -124,7 +145,8 @@ def run(args) -> int:
                 "bag_length_s": args.bag_length, "estimator": args.estimator,
                 "model": str(model) if args.estimator == "model" else None, "replay_rate": 1.0,
                 "node": "child process" if args.node_process else "in-process",
-                "bags_reused": bool(args.reuse_bags), "machine": platform.platform(),
+                "bags_reused": bool(args.reuse_bags), "params_file": args.params_file, "overrides": overrides,
+                "machine": platform.platform(),
                 "cpus": os.cpu_count(), "wall_min": round((time.time() - t0) / 60, 2)}
     prev = out / "fault_detection.json"
     if n_kept == len(scen) and prev.is_file():  # nothing replayed now: the replay's own facts stay
@@ -165,6 +187,9 @@ def main(argv=None) -> int:
     ap.add_argument("--node-process", action="store_true", help="run the node as a child process")
     ap.add_argument("--work", default=str(ROOT / "data" / "fault_detection"), help="bags, recordings, full report")
     ap.add_argument("--out", default=None, help="results folder (default: benchmarks/results, shipped model only)")
+    ap.add_argument("--params-file", default=None,
+                    help="a ROS parameters YAML (e.g. config/monitor_quiet.yaml) over the node's defaults: a candidate "
+                         "threshold set; needs --out, since benchmarks/results is for the node's defaults")
     ap.add_argument("--keep-bags", action="store_true", help="keep the rendered image bags")
     ap.add_argument("--restart", action="store_true", help="replay bags that were replayed already")
     ap.add_argument("--reuse-bags", action="store_true",

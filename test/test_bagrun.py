@@ -53,7 +53,42 @@ def test_a_recording_made_otherwise_is_not_kept(tmp_path):
     m = fake_model(tmp_path / "model")
     rec = write_session(tmp_path / "rec", m, {"diagnostics_period_s": 0.5, "onnx_threads": 2})
     assert recorded_otherwise(rec, "model", m, {"diagnostics_period_s": 0.5, "onnx_threads": 2}, True) is None
-    assert "onnx_threads" in recorded_otherwise(rec, "model", m, {"onnx_threads": 1}, True)
+    assert "onnx_threads" in recorded_otherwise(rec, "model", m, {"diagnostics_period_s": 0.5, "onnx_threads": 1}, True)
+    # a candidate threshold set then, the defaults now (or the other way round): made otherwise
+    cand = write_session(tmp_path / "cand", m, {"diagnostics_period_s": 0.5, "warn_threshold_deg": [5.0] * 6})
+    assert "warn_threshold_deg" in recorded_otherwise(cand, "model", m, {"diagnostics_period_s": 0.5}, True)
+    assert "persistence_s" in recorded_otherwise(rec, "model", m, {"diagnostics_period_s": 0.5, "onnx_threads": 2,
+                                                                   "persistence_s": 0.2}, True)
     assert "not oracle" in recorded_otherwise(rec, "oracle", None, {}, True)
     assert "not " in recorded_otherwise(rec, "model", tmp_path / "other.onnx", {}, True)
-    assert "in-process" in recorded_otherwise(rec, "model", m, {}, False)
+    assert "in-process" in recorded_otherwise(rec, "model", m, {"diagnostics_period_s": 0.5, "onnx_threads": 2}, False)
+
+
+def load_fault_benchmark():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "fault_detection.py"
+    spec = importlib.util.spec_from_file_location("fault_detection_benchmark", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fault_benchmark_takes_a_candidate_parameters_file_and_refuses_a_wrong_one(tmp_path):
+    import pytest
+
+    fd = load_fault_benchmark()
+    quiet = fd.ROOT / "config" / "monitor_quiet.yaml"
+    p = fd.params_file_overrides(quiet)
+    assert set(p) == {"warn_threshold_deg", "error_threshold_deg"} and len(p["warn_threshold_deg"]) == 6
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("armpose_estimator:\n  ros__parameters:\n    warn_treshold_deg: [1, 2, 3, 4, 5, 6]\n")
+    with pytest.raises(SystemExit, match="no parameter.*warn_treshold_deg"):
+        fd.params_file_overrides(typo)
+    other = tmp_path / "other.yaml"
+    other.write_text("some_other_node:\n  ros__parameters:\n    x: 1\n")
+    with pytest.raises(SystemExit, match="not a parameters file for armpose_estimator"):
+        fd.params_file_overrides(other)
+    with pytest.raises(SystemExit, match="needs --out"):
+        fd.main(["--params-file", str(quiet), "--estimator", "model"])

@@ -138,6 +138,10 @@ def stale_recording(recording) -> str | None:
     return None
 
 
+# the parameters a Session sets itself (besides those it is given)
+SESSION_PARAMS = ("hardware_id", "publish_debug_image", "publish_points", "model_path", "use_sim_time")
+
+
 def recorded_otherwise(recording, estimator: str, model, params: dict, in_process: bool) -> str | None:
     """None when ``recording`` was made with this estimator, model path, node parameters and node placement."""
     s = json.loads((Path(recording) / "session.json").read_text())
@@ -145,7 +149,9 @@ def recorded_otherwise(recording, estimator: str, model, params: dict, in_proces
         return f"estimator {s.get('estimator')}, not {estimator}"
     if estimator == "model" and Path(s.get("model_path") or "") != Path(model):
         return f"model {s.get('model_path')}, not {model}"
-    changed = sorted(k for k, v in params.items() if s.get("params", {}).get(k) != v)
+    then = {k: v for k, v in s.get("params", {}).items() if k not in SESSION_PARAMS}
+    now = {k: v for k, v in params.items() if k not in SESSION_PARAMS}
+    changed = sorted(k for k in set(then) | set(now) if then.get(k) != now.get(k))
     if changed:
         return "other node parameters: " + ", ".join(changed)
     if bool(s.get("in_process")) != bool(in_process):
