@@ -108,15 +108,12 @@ def run(args) -> int:
         if done and not args.restart:  # kept only if made as this run would make it
             stale = stale_recording(rec) or recorded_otherwise(rec, args.estimator, model, params,
                                                                not args.node_process)
-            if stale:
-                print(f"[{i + 1}/{len(scen)}] {sc.name}: the earlier replay is stale ({stale}): replaying",
-                      flush=True)
-                done = False
-        if done and not args.restart:
-            print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
-            pairs.append((truth, rec))
-            n_kept += 1
-            continue
+            if not stale:
+                print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
+                pairs.append((truth, rec))
+                n_kept += 1
+                continue
+            print(f"[{i + 1}/{len(scen)}] {sc.name}: the earlier replay is stale ({stale}): replaying", flush=True)
         kept_bag = args.reuse_bags and (bag / "faults.json").is_file() and \
             json.loads((bag / "faults.json").read_text()).get("scenario_hash") == sc.hash()
         for p in (truth, rec) if kept_bag else (bag, truth, rec):

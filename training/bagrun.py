@@ -19,6 +19,7 @@ confidence for the joints an occlusion hides: it checks the harness, never the m
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -105,10 +106,25 @@ def model_fingerprint(model) -> str:
         fovea = None
     if fovea:
         files.append(model.parent / fovea)
+    return _files_sha256(tuple((str(f), *_stat_key(f)) for f in files))
+
+
+def _stat_key(f: Path) -> tuple[int, int]:
+    try:
+        st = f.stat()
+        return st.st_size, st.st_mtime_ns
+    except OSError:
+        return -1, -1
+
+
+@functools.lru_cache(maxsize=16)
+def _files_sha256(files: tuple) -> str:
+    """Hash of the files (path, size, mtime) names, read once per version: a benchmark asks for every bag."""
     h = hashlib.sha256()
-    for f in files:
+    for name, size, _mtime in files:
+        f = Path(name)
         h.update(f.name.encode())
-        h.update(f.read_bytes() if f.is_file() else b"<missing>")
+        h.update(f.read_bytes() if size >= 0 and f.is_file() else b"<missing>")
     return h.hexdigest()
 
 
@@ -117,7 +133,7 @@ def replay_fingerprint(estimator: str, model, params: dict) -> str:
     node's parameters (its defaults with ``params`` over them; the per-session ``hardware_id`` left out)."""
     from armpose_ros.ros.estimator_node import PARAMETERS
 
-    effective = {k: v[0] for k, v in PARAMETERS.items()} | {k: v for k, v in params.items() if k != "hardware_id"}
+    effective = {k: v[0] for k, v in PARAMETERS.items()} | dict(params)
     effective.pop("hardware_id", None)
     d = {"estimator": estimator, "model": model_fingerprint(model) if estimator == "model" else None,
          "camera": hashlib.sha256(data_file("config", "camera.yaml").read_bytes()).hexdigest(), "params": effective}
