@@ -70,6 +70,9 @@ def test_quick_evaluation_through_the_runtime_path(tmp_path):
     assert np.allclose(sh["sets"]["as configured"]["random_median_deg"], np.median(e, 0))
     assert sh["sets"]["cast shadows"]["random_median_deg"] != sh["sets"]["as configured"]["random_median_deg"]
     assert "## With and without cast shadows" in (tmp_path / "evaluation.md").read_text()
+    t2 = m["table_II_twins_resolved"]  # the same cells (counts), with the twins resolved and the half-turn share
+    assert all(t2[k][b]["count"] == m["table_II"][k][b]["count"] for k in m["table_II"] for b in m["table_II"][k])
+    assert "with the image twins resolved" in (tmp_path / "evaluation.md").read_text()
     va = r["view_angle"]["bins"]  # every random image once per joint, in one viewing-direction bin
     assert [sum(b["count"][j] for b in va) for j in range(6)] == [24] * 6
     assert "## Error by viewing direction" in (tmp_path / "evaluation.md").read_text()

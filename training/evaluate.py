@@ -144,6 +144,24 @@ def angle_errors(q, q_true) -> np.ndarray:
     return np.degrees(np.abs(wrap_angle(q - q_true)))
 
 
+def table_ii(errors: np.ndarray, visibility: np.ndarray, half_turn: np.ndarray | None = None) -> dict:
+    """Table II: per link (1-6) and visibility bin, the RMSE (deg) of the joint that moves the link, the count
+    and the paper's value; with ``half_turn`` (bool per image) also the share of the cell's images it marks."""
+    table = {}
+    for link in range(1, 7):
+        vis = visibility[:, link]
+        table[link] = {}
+        for name, (lo, hi) in BINS.items():
+            sel = (vis >= lo) & (vis < hi)
+            e = errors[sel, link - 1]
+            cell = {"rmse": float(np.sqrt(np.mean(e ** 2))) if sel.any() else None, "count": int(sel.sum()),
+                    "paper": PAPER_TABLE_II[link].get(int(name)) if name.isdigit() else None}
+            if half_turn is not None:
+                cell["half_turn_fraction"] = float(half_turn[sel].mean()) if sel.any() else None
+            table[link][name] = cell
+    return table
+
+
 def twin_resolved_errors(model, q, q_true) -> np.ndarray:
     """Angle errors (deg) of the estimate or of its wrist twin (``RobotModel.wrist_flip``: the same flange and
     tool, links 4-5 a few mm apart), whichever is nearer the truth on joints 4-6: what the fault monitor
@@ -362,16 +380,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
         e_sw = angle_errors(sweep["q"][m], sweep["q_true"])
         e_rd = angle_errors(rand["q"][m], rand["q_true"])
         sweep_rmse = [float(np.sqrt(np.mean(e_sw[j_sweep == j, j] ** 2))) for j in range(6)]
-        table = {}
-        for link in range(1, 7):
-            vis = rand["visibility"][:, link]
-            table[link] = {}
-            for name, (lo, hi) in BINS.items():
-                sel = (vis >= lo) & (vis < hi)
-                e = e_rd[sel, link - 1]
-                table[link][name] = {"rmse": float(np.sqrt(np.mean(e ** 2))) if sel.any() else None,
-                                     "count": int(sel.sum()), "paper": PAPER_TABLE_II[link].get(int(name))
-                                     if name.isdigit() else None}
+        table = table_ii(e_rd, rand["visibility"])
         conf = rand["confidence"][m] >= 0.5  # "confident": more likely than not within the tolerance (2 deg)
         confident = [float(np.sqrt(np.mean(e_rd[conf[:, j], j] ** 2))) if conf[:, j].any() else None
                      for j in range(6)]
@@ -396,6 +405,10 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             "within_tolerance_fraction": (e_tw < np.degrees(fitters[m].angle_tolerance)).mean(0).tolist(),
             "random_mae_deg": e_rd.mean(0).tolist(),
             "table_II": table,
+            # the same cells with the image twins resolved (the twin nearest the truth, as the fault monitor
+            # compares), and the share of each cell read with joint 1 half a turn off (the shoulder's near-twin)
+            "table_II_twins_resolved": table_ii(monitor_errors(md.robot, rand["q"][m], rand["q_true"]),
+                                                rand["visibility"], half_turn=e_rd[:, 0] > 90.0),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
         }
     report["tools"] = {"mode": "refine", "trained_with": tool, "images": n_tool,
@@ -518,6 +531,27 @@ def _summary_rows(label: str, t: dict, gt90: bool) -> list[str]:
             + (f" | {t['ADD_mean_mm']:.1f} |" if row == "RMSE" else " | |") for row, key in rows]
 
 
+def table_ii_twins_markdown(r: dict, mode: str = "refine") -> list[str]:
+    """The Table II cells again with the image twins resolved (reports from before it lack them: no lines)."""
+    t2 = r["modes"].get(mode, {}).get("table_II_twins_resolved")
+    if not t2:
+        return []
+    lines = ["", f"### The same cells with the image twins resolved ({mode})", "",
+             "The twin nearest the truth: the wrist twin (above) and the shoulder's near-twin (joint 1 + 180 deg, "
+             "joint 2 -> -180 deg - joint 2, joint 3 negated; `RobotModel.shoulder_twin`), which a single image with "
+             "link 1 hidden shows almost the same. This is what the fault monitor compares with an encoder, not a "
+             "result to set against the paper's. Cells: RMSE (count), then the share of the cell's images read "
+             "with joint 1 half a turn off (error above 90 deg).", "",
+             "| link | 30 % | 50 % | 70 % | >90 % |", "|---|---|---|---|---|"]
+    for link in range(1, 7):
+        t = t2[str(link)] if str(link) in t2 else t2[link]
+        cells = [f"{_f(c['rmse'])} ({c['count']}), {_f(100 * c['half_turn_fraction'])} %"
+                 if c.get("half_turn_fraction") is not None else f"{_f(c['rmse'])} ({c['count']})"
+                 for c in (t[name] for name in BINS)]
+        lines.append(f"| {link} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown(r: dict) -> str:
     lines = [f"# Evaluation of `{r['model']}`", "",
              f"Tool `{r['tool']}`, {r['keypoints']} keypoints; {r['n_sweep']} sweep images "
@@ -563,6 +597,7 @@ def markdown(r: dict) -> str:
                 c = t[name]
                 cells.append(f"{_f(c['rmse'])} ({c['count']})" + (f" / {c['paper']}" if c["paper"] else ""))
             lines.append(f"| {link} | {m} | " + " | ".join(cells) + " |")
+    lines += table_ii_twins_markdown(r)
     lines += ["", "## ADD (keypoints posed at the estimate vs the truth)", "", "| mode | mean (mm) | median (mm) | "
               "AUC 0-100 mm |", "|---|---:|---:|---:|"]
     for m in MODES:
