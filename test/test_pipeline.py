@@ -45,3 +45,18 @@ def test_a_total_budget_too_small_for_the_first_stage_is_a_clear_error(tmp_path,
               "--workers", "1", "--name", "tiny", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"),
               "--model-dir", str(tmp_path / "models")])
     assert not (tmp_path / "models").exists()  # nothing trained, nothing exported
+
+
+def test_a_first_stage_short_of_the_reference_run_is_warned_about():
+    """The budget is wall-clock time: the default command on a slow machine says its model will be weaker."""
+    from types import SimpleNamespace
+
+    from training.pipeline import REFERENCE_FIRST_STAGE_MIN, slow_machine_note
+
+    a = SimpleNamespace(count=150_000, total_minutes=118.0, fovea_minutes=20.0)
+    assert slow_machine_note(REFERENCE_FIRST_STAGE_MIN, a) is None
+    note = slow_machine_note(49.7, a)
+    assert note.startswith("warning: the first stage gets 49.7 min") and "weaker model" in note
+    # a run with its own sizes or budget is not measured against the reference run
+    assert slow_machine_note(5.0, SimpleNamespace(count=5000, total_minutes=118.0, fovea_minutes=20.0)) is None
+    assert slow_machine_note(5.0, SimpleNamespace(count=150_000, total_minutes=30.0, fovea_minutes=20.0)) is None

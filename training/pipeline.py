@@ -31,6 +31,21 @@ from armpose_ros.metadata import InputSpec
 from armpose_ros.paths import SOURCE_ROOT, data_file
 from armpose_ros.viewpoints import default_viewpoints
 
+# The first stage's training minutes in run s18 (reports/runs/2026-12-14_s18): the documented command on a machine
+# that rendered 230-250 img/s and trained 190-199 img/s, the run whose model is within 20 % of the shipped one
+REFERENCE_FIRST_STAGE_MIN = 78.9
+
+
+def slow_machine_note(train_minutes: float, a) -> str | None:
+    """A warning when the wall-clock budget leaves the first stage much less training than the reference run had:
+    the budget is time, not images, so a slower machine (or a busy one) makes a weaker model in the same 2 hours."""
+    defaults = a.count == 150_000 and a.total_minutes == 118.0 and a.fovea_minutes == 20.0
+    if not defaults or train_minutes >= 0.8 * REFERENCE_FIRST_STAGE_MIN:
+        return None
+    return (f"warning: the first stage gets {train_minutes:.1f} min, against {REFERENCE_FIRST_STAGE_MIN} min in run "
+            "s18 (reports/runs/2026-12-14_s18), whose model is within 20 % of the shipped one: rendering was slower on "
+            "this machine, or it is busy, so expect a weaker model (see its validation error and epochs in log.csv)")
+
 
 def main(argv=None):
     from .train import reexec_with_malloc_env
@@ -108,6 +123,9 @@ def main(argv=None):
         spent = (time.time() - t0) / 60
         train_minutes = a.total_minutes - spent - (a.fovea_minutes if fovea else 0.0) - a.reserve_minutes
         print(f"{spent:.1f} of {a.total_minutes:.0f} min spent on data: the first stage trains {train_minutes:.1f} min")
+        note = slow_machine_note(train_minutes, a)
+        if note:
+            print(note)
         if train_minutes < 1:
             raise SystemExit(f"--total-minutes {a.total_minutes} leaves the first stage {train_minutes:.1f} min "
                              "of training: give more minutes or fewer images")
