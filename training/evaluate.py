@@ -376,6 +376,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     report = {"model": model_path.name, "tool": tool, "keypoints": len(kp), "quick": quick, "seed": seed,
               "n_sweep": int(len(q_sweep)), "n_random": int(n_random), "sweep_step_deg": sweep_step,
               "modes": {}}
+    # the errors the fault monitor sees (image twins resolved, the twin nearest the truth), per mode
+    e_mon_modes = {m: monitor_errors(md.robot, rand["q"][m], rand["q_true"]) for m in MODES}
     for m in MODES:
         e_sw = angle_errors(sweep["q"][m], sweep["q_true"])
         e_rd = angle_errors(rand["q"][m], rand["q_true"])
@@ -407,8 +409,7 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
             "table_II": table,
             # the same cells with the image twins resolved (the twin nearest the truth, as the fault monitor
             # compares), and the share of each cell read with joint 1 half a turn off (the shoulder's near-twin)
-            "table_II_twins_resolved": table_ii(monitor_errors(md.robot, rand["q"][m], rand["q_true"]),
-                                                rand["visibility"], half_turn=e_rd[:, 0] > 90.0),
+            "table_II_twins_resolved": table_ii(e_mon_modes[m], rand["visibility"], half_turn=e_rd[:, 0] > 90.0),
             "fit_ms": timing_ms(rand["t"][f"fit_{m}"]),
         }
     report["tools"] = {"mode": "refine", "trained_with": tool, "images": n_tool,
@@ -420,8 +421,8 @@ def evaluate(model_path: Path, out_dir: Path, n_random: int = 6000, sweep_step: 
     report["view_angle"] = {"mode": "refine", **by_view_angle(
         twin_resolved_errors(md.robot, rand["q"]["refine"], rand["q_true"]),
         view_cosines(fitters["refine"], md.camera.T_base_camera, rand["q_true"]))}
-    e_mon = monitor_errors(md.robot, rand["q"]["refine"], rand["q_true"])
-    report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon, rand["confidence"]["refine"])}
+    report["suggested_thresholds"] = {"mode": "refine", **suggest_thresholds(e_mon_modes["refine"],
+                                                                             rand["confidence"]["refine"])}
     report["refine_solver"] = solver_agreement(md.robot, rand, "refine", "refine_scipy",
                                                fitters["refine"].refine_solver)
     report["timing_ms"] = {k: timing_ms(v) for k, v in rand["t"].items() if v}

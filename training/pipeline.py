@@ -34,13 +34,14 @@ from armpose_ros.viewpoints import default_viewpoints
 # The first stage's training minutes in run s18 (reports/runs/2026-12-14_s18): the documented command on a machine
 # that rendered 230-250 img/s and trained 190-199 img/s, the run whose model is within 20 % of the shipped one
 REFERENCE_FIRST_STAGE_MIN = 78.9
+# the command's default sizes and budgets (its options' defaults): the reference run's
+DEFAULTS = {"count": 150_000, "total_minutes": 118.0, "fovea_minutes": 20.0}
 
 
 def slow_machine_note(train_minutes: float, a) -> str | None:
     """A warning when the wall-clock budget leaves the first stage much less training than the reference run had:
     the budget is time, not images, so a slower machine (or a busy one) makes a weaker model in the same 2 hours."""
-    defaults = a.count == 150_000 and a.total_minutes == 118.0 and a.fovea_minutes == 20.0
-    if not defaults or train_minutes >= 0.8 * REFERENCE_FIRST_STAGE_MIN:
+    if any(getattr(a, k) != v for k, v in DEFAULTS.items()) or train_minutes >= 0.8 * REFERENCE_FIRST_STAGE_MIN:
         return None
     return (f"warning: the first stage gets {train_minutes:.1f} min, against {REFERENCE_FIRST_STAGE_MIN} min in run "
             "s18 (reports/runs/2026-12-14_s18), whose model is within 20 % of the shipped one: rendering was slower on "
@@ -55,11 +56,12 @@ def main(argv=None):
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tool", default="gripper", choices=["gripper", "none"])
-    p.add_argument("--count", type=int, default=150_000, help="training images (150k: about 16 min to render)")
+    p.add_argument("--count", type=int, default=DEFAULTS["count"],
+                   help="training images (150k: about 16 min to render)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data/train_<tool>)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<name>)")
-    p.add_argument("--total-minutes", type=float, default=118.0,
+    p.add_argument("--total-minutes", type=float, default=DEFAULTS["total_minutes"],
                    help="wall-clock budget from the start to the calibrated model; the first stage trains for what "
                         "is left after rendering both datasets, less --fovea-minutes and --reserve-minutes")
     p.add_argument("--train-minutes", type=float, default=None,
@@ -80,7 +82,8 @@ def main(argv=None):
                    help="network head (default: training.network.NetConfig.head)")
     p.add_argument("--fovea-count", type=int, default=60_000,
                    help="fovea training images (60k: about 7 min to render); 0: no fovea stage")
-    p.add_argument("--fovea-minutes", type=float, default=20.0, help="training budget of the fovea's network")
+    p.add_argument("--fovea-minutes", type=float, default=DEFAULTS["fovea_minutes"],
+                   help="training budget of the fovea's network")
     p.add_argument("--fovea-data", type=Path, default=None, help="fovea dataset folder (default: data/fovea_<tool>)")
     p.add_argument("--shadow-prob", type=float, default=0.0,
                    help="share of both stages' renders with cast shadows (at 256 shadow-map texels; a shadowed "
