@@ -289,3 +289,72 @@ def test_compiled_falls_back_to_eager_and_says_why(monkeypatch):
     monkeypatch.delenv("CXX", raising=False)
     monkeypatch.setattr(shutil, "which", lambda name: None)
     assert compiled(fn, True, said.append) is fn and "no C++ compiler" in said[-1]
+
+
+def test_twin_head_learns_the_shoulder_side_and_warm_starts_from_a_plain_checkpoint(tiny_data, tmp_path):
+    """The twin head (NetConfig.twin_head) trains beside the clouds: its cross-entropy on the training images falls,
+    the log has its validation accuracy, and a checkpoint without the head warm-starts it (a new head only)."""
+    import torch
+    import torch.nn.functional as F
+
+    from training.network import NetConfig, build_network, twin_side_target
+    from training.train import (
+        TrainConfig,
+        compute_targets,
+        image_targets,
+        lift_geometry,
+        load_labels,
+        load_training_arrays,
+        normalize,
+        setup_targets,
+        to_input,
+        train,
+        warm_start,
+    )
+
+    images, q, info = load_training_arrays(tiny_data)
+    _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
+    targets = compute_targets(model, T_V, P_initial[:20], labels[:20], q)
+    plain_cfg = NetConfig(input_size=64, n_points=20, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8,
+                          head="coord", decoder_channels=16)
+    twin_cfg = NetConfig(**{**plain_cfg.to_dict(), "twin_head": True, "twin_hidden": 16})
+    geometry = lift_geometry(info, T_V, targets)
+    lab = load_labels(tiny_data)
+    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    y = twin_side_target(torch.as_tensor(q[:, 1], dtype=torch.float32))
+    assert torch.all((y > 0.5) == torch.as_tensor(q[:, 1] > -np.pi / 2))
+    # the twin of a pose lands on the other side
+    tw = np.array([model.shoulder_twin(qq) for qq in q[:20]], dtype=object)
+    ok = [t is not None and abs(qq[1] + np.pi / 2) > 0.1 for t, qq in zip(tw, q[:20], strict=True)]
+    assert any(ok)
+    for t, qq, o in zip(tw, q[:20], ok, strict=True):
+        if o:
+            assert (t[1] > -np.pi / 2) != (qq[1] > -np.pi / 2)
+    x = normalize(to_input(torch.from_numpy(images)))
+
+    def bce(net):
+        with torch.no_grad():
+            return F.binary_cross_entropy(net.eval().forward_with_twin(x)[1], y).item()
+
+    with pytest.raises(ValueError, match="joint angles"):
+        train(images, targets, twin_cfg, TrainConfig(epochs=1), tmp_path / "no_q", log=lambda *a: None,
+              geometry=geometry, uv_targets=uv)
+    torch.manual_seed(0)
+    start = bce(build_network(twin_cfg, geometry))
+    cfg = TrainConfig(epochs=15, batch=16, lr=3e-3, val_fraction=0.2, precision="fp32", twin_weight=5.0)
+    net = train(images, targets, twin_cfg, cfg, tmp_path / "twin", log=lambda *a: None, geometry=geometry,
+                uv_targets=uv, q=q)
+    assert bce(net) < 0.8 * start, (bce(net), start)
+    rows = list(csv.DictReader((tmp_path / "twin" / "log.csv").open()))
+    assert all(0.0 <= float(r["twin_val_acc"]) <= 1.0 for r in rows)
+    # a plain network's checkpoint starts the twin network (the head is new); the reverse is refused
+    train(images, targets, plain_cfg, TrainConfig(epochs=1, batch=16, val_fraction=0.2), tmp_path / "plain",
+          log=lambda *a: None, geometry=geometry, uv_targets=uv)
+    fresh = build_network(twin_cfg, geometry)
+    warm_start(fresh, tmp_path / "plain" / "best.pt", log=lambda *a: None)
+    plain_sd = torch.load(tmp_path / "plain" / "best.pt", weights_only=False)["net"]
+    torch.testing.assert_close(fresh.state_dict()["out_x.weight"], plain_sd["out_x.weight"])
+    with pytest.raises(RuntimeError, match="not a checkpoint of this network"):
+        warm_start(build_network(plain_cfg, geometry), tmp_path / "twin" / "best.pt", log=lambda *a: None)
+    with pytest.raises(ValueError, match="no twin head"):
+        build_network(plain_cfg, geometry).forward_with_twin(x[:2])

@@ -52,6 +52,11 @@ class NetConfig:
     heatmap_stride: int = 8  # 4 is 4x the softmax work for the n*m heatmaps, too slow to train here
     coord_bins_per_px: int = 2  # coord head: bins per input pixel along each image axis
     coord_hidden: int = 256  # coord head: width of the shared per-keypoint MLP
+    # coord head: also a logit for which of the shoulder's near-twins the image shows (``twin_side``), read from
+    # the deepest encoder map.  The clouds' loss hardly tells the twins apart (their keypoints lie 50-133 mm from
+    # each other, about the network's mean error), so the half turns of joint 1 get their own signal.
+    twin_head: bool = False
+    twin_hidden: int = 128
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -165,6 +170,10 @@ class _Pyramid(nn.Module):
         self.smooth = nn.ModuleList(ResBlock(D, D, 1) for _ in widths[self.first:-1])
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
+        return self.features_and_deepest(x)[0]
+
+    def features_and_deepest(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pyramid's map at the heatmap stride, and the encoder's deepest map (what a global head reads)."""
         f, feats = self.stem(x), []
         for st in self.stages:
             f = st(f)
@@ -174,7 +183,7 @@ class _Pyramid(nn.Module):
         for i in range(len(feats) - 2, -1, -1):
             p = F.interpolate(p, scale_factor=2.0, mode="nearest") + self.lateral[i](feats[i])
             p = self.smooth[i](p)
-        return p
+        return p, feats[-1]
 
 
 class _PyramidLifter(_Pyramid):
@@ -294,14 +303,36 @@ def _build_coord_head(net: nn.Module, cfg: NetConfig, n_depths: int) -> None:
     net.register_buffer("bin_px", (torch.arange(net.n_bins, dtype=torch.float32) + 0.5) / k - 0.5)
 
 
+def _build_twin_head(net: nn.Module, cfg: NetConfig) -> None:
+    """``cfg.twin_head``: an MLP from the deepest encoder map (flattened: where things are matters) to one logit,
+    the image's shoulder-twin side (:func:`twin_side_target`)."""
+    S = cfg.input_size // 2 ** len(cfg.widths)
+    net.twin = nn.Sequential(nn.Flatten(), nn.Linear(cfg.widths[-1] * S * S, cfg.twin_hidden), nn.GELU(),
+                             nn.Linear(cfg.twin_hidden, 1))
+
+
+def twin_side_target(q2: torch.Tensor, width_deg: float = 3.0) -> torch.Tensor:
+    """Joint 2 (rad, any shape) -> the twin-side label in [0, 1]: 1 when joint 2 leans forward of vertical
+    (q2 > -90 deg), 0 behind it.  The shoulder's near-twin (``RobotModel.shoulder_twin``: q2 -> -180 deg - q2)
+    always lands on the other side; soft over a few degrees at vertical, where the two are told apart by joint 1
+    and 3 anyway."""
+    return torch.sigmoid((q2 + torch.pi / 2) / np.radians(width_deg))
+
+
 class _CoordHeadMixin:
     """Forward pieces of the coordinate-classification head (built by :func:`_build_coord_head`)."""
 
     def _heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        f = self.keypoint_maps(self.features(x))  # (B, m*c, H, W)
+        return self._heads_twin(x)[:3]
+
+    def _heads_twin(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Column and row logits, depths, and the twin-side logit (B,) (None without ``cfg.twin_head``)."""
+        f, deep = self.features_and_deepest(x)
+        f = self.keypoint_maps(f)  # (B, m*c, H, W)
         B = f.shape[0]
         h = self.mlp(f.reshape(B, self.cfg.n_points, -1))  # (B, m, hidden)
-        return self.out_x(h), self.out_y(h), self.out_z(h)
+        t = self.twin(deep)[:, 0] if getattr(self, "twin", None) is not None else None
+        return self.out_x(h), self.out_y(h), self.out_z(h), t
 
     def _pixels(self, lx: torch.Tensor, ly: torch.Tensor) -> torch.Tensor:
         """1-D soft-argmaxes -> (B, m, 2) input pixels, float32."""
@@ -312,7 +343,7 @@ class _CoordHeadMixin:
     def heatmap_loss(self, logits: tuple[torch.Tensor, torch.Tensor], uv: torch.Tensor) -> torch.Tensor:
         """Cross-entropy of the column and row distributions against the true pixels (B, m, 2)."""
         k, nb = self.cfg.coord_bins_per_px, self.n_bins
-        lx, ly = logits
+        lx, ly = logits[:2]
         return -(_splat_1d(uv[..., 0], nb, k) * torch.log_softmax(lx, -1)).sum(-1).mean() \
             - (_splat_1d(uv[..., 1], nb, k) * torch.log_softmax(ly, -1)).sum(-1).mean()
 
@@ -323,13 +354,26 @@ class CoordPerspectiveGenerator(_CoordHeadMixin, _PyramidLifter):
     def __init__(self, cfg: NetConfig, geometry: LiftGeometry):
         super().__init__(cfg, geometry)
         _build_coord_head(self, cfg, cfg.n_views)
+        self.twin = None
+        if cfg.twin_head:
+            _build_twin_head(self, cfg)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._lift_coord(*self._heads(x))
 
-    def forward_with_logits(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        lx, ly, dz = self._heads(x)
-        return self._lift_coord(lx, ly, dz), (lx.float(), ly.float())
+    def forward_with_logits(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+        """Clouds and the logits the training's losses read: (columns, rows), and the twin side's with
+        ``cfg.twin_head``."""
+        lx, ly, dz, t = self._heads_twin(x)
+        logits = (lx.float(), ly.float()) if t is None else (lx.float(), ly.float(), t.float())
+        return self._lift_coord(lx, ly, dz), logits
+
+    def forward_with_twin(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clouds and the twin-side probability (B,) (``cfg.twin_head``)."""
+        if self.twin is None:
+            raise ValueError("this network has no twin head (NetConfig.twin_head)")
+        lx, ly, dz, t = self._heads_twin(x)
+        return self._lift_coord(lx, ly, dz), torch.sigmoid(t.float())
 
     def _lift_coord(self, lx: torch.Tensor, ly: torch.Tensor, dz: torch.Tensor) -> torch.Tensor:
         with torch.autocast("cpu", enabled=False):  # the geometry needs float32

@@ -33,6 +33,7 @@ from .network import (
     build_network,
     camera_depths,
     count_parameters,
+    twin_side_target,
 )
 
 MEAN = (0.485, 0.456, 0.406)
@@ -104,6 +105,9 @@ class TrainConfig:
     # hard examples: each image's 3-D loss weighted by (its loss / the batch mean) ** hard_weight (detached,
     # normalized to mean 1); 0 = plain mean.  The joint errors are a heavy tail of whole links read wrong.
     hard_weight: float = 0.0
+    # twin head (NetConfig.twin_head): weight of the binary cross-entropy of the twin-side logit against
+    # network.twin_side_target(joint 2), beside the clouds' loss (metres, about 0.05 after the first epoch)
+    twin_weight: float = 0.1
     precision: str = field(default_factory=default_precision)  # bf16 autocast or fp32, see default_precision
     # torch.compile the training step's forward (and so its backward): 15 % more images a second on the shipped
     # network here (173 vs 150 img/s at batch 64, bf16), for about 30 s of compiling at the first step.  Off by
@@ -285,9 +289,10 @@ class Run:
 
 def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: TrainConfig, out_dir: Path,
           resume: bool = False, log=print, geometry: LiftGeometry | None = None, uv_targets: np.ndarray | None = None,
-          init: Path | None = None):
+          init: Path | None = None, q: np.ndarray | None = None):
     """Train into ``out_dir``; ``resume`` continues its ``last.pt``, ``init`` (a checkpoint of the same network)
-    starts from those weights with a fresh optimizer and schedule (a warm restart; ignored when resuming)."""
+    starts from those weights with a fresh optimizer and schedule (a warm restart; ignored when resuming).
+    ``q`` (N, dof): the joint angles, which the twin head (``net_cfg.twin_head``) needs for its labels."""
     from tqdm import tqdm
 
     torch.set_num_threads(cfg.threads)
@@ -298,6 +303,11 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
     imgs = torch.from_numpy(images)
     tgt = torch.from_numpy(targets)
     uvt = None if uv_targets is None else torch.from_numpy(uv_targets)
+    if net_cfg.twin_head and (q is None or uvt is None):
+        raise ValueError("the twin head needs the joint angles (q) and the pixel targets (uv_targets)")
+    twin_t = None
+    if net_cfg.twin_head:
+        twin_t = twin_side_target(torch.as_tensor(np.asarray(q)[:, 1], dtype=torch.float32))
     mean = tgt[train_idx].mean(0)
     std = tgt[train_idx].std(0).clamp_min(1e-3)
     if net_cfg.head != "regression" and geometry is None:
@@ -331,6 +341,8 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
                 loss = point_loss(pred, y, cfg.hard_weight)  # metres; L1 beyond 1 cm
                 if w_hm > 0:
                     loss = loss + w_hm * net.heatmap_loss(logits, uvt[b])
+                if twin_t is not None:
+                    loss = loss + cfg.twin_weight * F.binary_cross_entropy_with_logits(logits[2], twin_t[b])
             else:
                 pred = predict(net, normalize(x), cfg.precision, step_fn)
                 loss = point_loss(pred, y, cfg.hard_weight)
@@ -351,9 +363,13 @@ def train(images: np.ndarray, targets: np.ndarray, net_cfg: NetConfig, cfg: Trai
         row = {"epoch": epoch + 1, "train_loss_mm": running / n_steps * 1000, "val_error_mm": val_mm,
                "lr": opt.param_groups[0]["lr"], "epoch_s": dt, "img_per_s": n_steps * cfg.batch / dt,
                "elapsed_min": (time.time() - run.t_start) / 60}
+        if twin_t is not None:
+            q2v = torch.as_tensor(np.asarray(q)[val_idx, 1], dtype=torch.float32)
+            row["twin_val_acc"] = twin_accuracy(net, imgs[val_idx], q2v, precision=cfg.precision)
         write_csv_row(run.csv_path, row, fresh=run.fresh_csv(epoch))
         log(f"epoch {epoch + 1}: train {row['train_loss_mm']:.1f} mm, val {val_mm:.1f} mm mean point error, "
-            f"{row['img_per_s']:.0f} img/s")
+            + (f"twin side right on {100 * row['twin_val_acc']:.1f} % of val, " if "twin_val_acc" in row else "")
+            + f"{row['img_per_s']:.0f} img/s")
         improved = val_mm < best
         best = min(best, val_mm)
         save_checkpoints(out_dir, net, opt, epoch, best, improved, time.time() - run.t_start,
@@ -371,8 +387,11 @@ def warm_start(net, init: Path | None, log=print) -> None:
     """``--init``: load a checkpoint's weights (``{"net": state_dict}``, best.pt or an exported run's .pt) into
     ``net``; the optimizer and schedule start fresh.  Nothing when ``init`` is None."""
     if init is not None:
-        net.load_state_dict(torch.load(init, weights_only=False)["net"])
-        log(f"weights from {init}")
+        missing, unexpected = net.load_state_dict(torch.load(init, weights_only=False)["net"], strict=False)
+        new = [k for k in missing if not k.startswith("twin.")]
+        if new or unexpected:
+            raise RuntimeError(f"{init} is not a checkpoint of this network: missing {new}, unexpected {unexpected}")
+        log(f"weights from {init}" + (" (a new twin head)" if missing else ""))
 
 
 def point_loss(pred: torch.Tensor, y: torch.Tensor, hard_weight: float = 0.0) -> torch.Tensor:
@@ -414,6 +433,23 @@ def evaluate(net, images: torch.Tensor, targets: torch.Tensor, batch: int = 256,
         err += (p - targets[i:i + batch]).norm(dim=-1).mean((1, 2)).sum().item()
         n += len(p)
     return err / n
+
+
+@torch.no_grad()
+def twin_accuracy(net, images: torch.Tensor, q2: torch.Tensor, batch: int = 256, precision: str | None = None,
+                  margin_deg: float = 10.0) -> float:
+    """Share of images whose twin side (``forward_with_twin``) is read right, of those with joint 2 at least
+    ``margin_deg`` from vertical (nearer, the label is soft and the twins differ in joints 1 and 3 anyway)."""
+    net.eval()
+    keep = (q2 + np.pi / 2).abs() >= np.radians(margin_deg)
+    right, n = 0, 0
+    for i in range(0, len(images), batch):
+        k = keep[i:i + batch]
+        with autocast(precision):
+            _, p = net.forward_with_twin(normalize(to_input(images[i:i + batch])))
+        right += ((p > 0.5) == (q2[i:i + batch] > -np.pi / 2))[k].sum().item()
+        n += int(k.sum())
+    return right / max(n, 1)
 
 
 def plot_curves(csv_path: Path, png: Path, train_label: str = "train loss (smooth L1, mm)") -> None:
@@ -474,19 +510,23 @@ def main(argv=None):
     p.add_argument("--hard-weight", type=float, default=TrainConfig.hard_weight,
                    help="weight each image's loss by (loss / batch mean) ** this (0: plain mean)")
     p.add_argument("--no-compile", action="store_true", help="train eager, without torch.compile")
+    p.add_argument("--twin-head", action="store_true",
+                   help="coord head: also learn which shoulder twin the image shows (NetConfig.twin_head)")
+    p.add_argument("--twin-weight", type=float, default=TrainConfig.twin_weight)
     a = p.parse_args(argv)
     images, q, info = load_training_arrays(a.data)
     net_cfg, model, T_V, P_initial, labels = setup_targets(info, a.keypoints)
     targets = compute_targets(model, T_V, P_initial, labels, q)
     from dataclasses import replace
-    net_cfg = replace(net_cfg, head=a.head)
+    net_cfg = replace(net_cfg, head=a.head, twin_head=a.twin_head)
     cfg = TrainConfig(epochs=a.epochs, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
-                      time_budget_min=a.time_budget_min, hard_weight=a.hard_weight, compile=not a.no_compile)
+                      time_budget_min=a.time_budget_min, hard_weight=a.hard_weight, compile=not a.no_compile,
+                      twin_weight=a.twin_weight)
     t = time.time()
     lab = load_labels(a.data)
     uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
     train(images, targets, net_cfg, cfg, a.out, resume=a.resume, geometry=lift_geometry(info, T_V, targets),
-          uv_targets=uv, init=a.init)
+          uv_targets=uv, init=a.init, q=q)
     (a.out / "train_info.json").write_text(json.dumps({"train_seconds": time.time() - t, "config": cfg.__dict__,
                                                        "net": net_cfg.to_dict(), "data": str(a.data),
                                                        "init": None if a.init is None else str(a.init)}, indent=1))
