@@ -14,6 +14,28 @@ def tiny_data(tmp_path_factory):
     return out
 
 
+def _small_coord_setup(tiny_data, n_points: int = 20):
+    """The tiny dataset with a small coord-head network: images, q, targets, its config, geometry and pixels."""
+    from training.network import NetConfig
+    from training.train import (
+        compute_targets,
+        image_targets,
+        lift_geometry,
+        load_labels,
+        load_training_arrays,
+        setup_targets,
+    )
+
+    images, q, info = load_training_arrays(tiny_data)
+    _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
+    targets = compute_targets(model, T_V, P_initial[:n_points], labels[:n_points], q)
+    net_cfg = NetConfig(input_size=64, n_points=n_points, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1),
+                        head_channels=8, head="coord", decoder_channels=16)
+    lab = load_labels(tiny_data)
+    return (images, q, model, targets, net_cfg, lift_geometry(info, T_V, targets),
+            image_targets(targets, T_V, lab["K"], lab["T_base_camera"]))
+
+
 @pytest.mark.parametrize("head", ["heatmap", "coord", "regression"])
 def test_train_reduces_error_and_resumes(tiny_data, tmp_path, head):
     from training.network import NetConfig
@@ -239,29 +261,10 @@ def test_compiled_step_matches_eager_and_trains(tiny_data, tmp_path):
     plain module's weights (the checkpoint loads into an uncompiled network)."""
     import torch
 
-    from training.network import NetConfig, build_network
-    from training.train import (
-        TrainConfig,
-        compiled,
-        compute_targets,
-        image_targets,
-        lift_geometry,
-        load_labels,
-        load_training_arrays,
-        normalize,
-        setup_targets,
-        to_input,
-        train,
-    )
+    from training.network import build_network
+    from training.train import TrainConfig, compiled, normalize, to_input, train
 
-    images, q, info = load_training_arrays(tiny_data)
-    _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
-    targets = compute_targets(model, T_V, P_initial[:20], labels[:20], q)
-    net_cfg = NetConfig(input_size=64, n_points=20, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8,
-                        head="coord", decoder_channels=16)
-    geometry = lift_geometry(info, T_V, targets)
-    lab = load_labels(tiny_data)
-    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    images, _q, _model, targets, net_cfg, geometry, uv = _small_coord_setup(tiny_data)
     cfg = TrainConfig(epochs=1, batch=16, lr=3e-3, val_fraction=0.2, compile=True, precision="fp32")
     net = train(images, targets, net_cfg, cfg, tmp_path, log=lambda *a: None, geometry=geometry, uv_targets=uv)
     assert next(csv.DictReader((tmp_path / "log.csv").open()))["val_error_mm"]
@@ -294,33 +297,18 @@ def test_compiled_falls_back_to_eager_and_says_why(monkeypatch):
 def test_twin_head_learns_the_shoulder_side_and_warm_starts_from_a_plain_checkpoint(tiny_data, tmp_path):
     """The twin head (NetConfig.twin_head) trains beside the clouds: its cross-entropy on the training images falls,
     the log has its validation accuracy, and a checkpoint without the head warm-starts it (a new head only)."""
+    from dataclasses import replace
+
     import torch
     import torch.nn.functional as F
 
-    from training.network import NetConfig, build_network, twin_side_target
-    from training.train import (
-        TrainConfig,
-        compute_targets,
-        image_targets,
-        lift_geometry,
-        load_labels,
-        load_training_arrays,
-        normalize,
-        setup_targets,
-        to_input,
-        train,
-        warm_start,
-    )
+    from training.network import build_network, twin_side_target
+    from training.train import TrainConfig, normalize, to_input, train, warm_start
 
-    images, q, info = load_training_arrays(tiny_data)
-    _cfg, model, T_V, P_initial, labels = setup_targets(info, None)
-    targets = compute_targets(model, T_V, P_initial[:20], labels[:20], q)
-    plain_cfg = NetConfig(input_size=64, n_points=20, widths=(8, 16, 16, 32), blocks=(1, 1, 1, 1), head_channels=8,
-                          head="coord", decoder_channels=16)
-    twin_cfg = NetConfig(**{**plain_cfg.to_dict(), "twin_head": True, "twin_hidden": 16})
-    geometry = lift_geometry(info, T_V, targets)
-    lab = load_labels(tiny_data)
-    uv = image_targets(targets, T_V, lab["K"], lab["T_base_camera"])
+    images, q, model, targets, plain_cfg, geometry, uv = _small_coord_setup(tiny_data)
+    twin_cfg = replace(plain_cfg, twin_head=True, twin_hidden=16)
+    with pytest.raises(ValueError, match="coord head only"):
+        build_network(replace(twin_cfg, head="heatmap"), geometry)
     y = twin_side_target(torch.as_tensor(q[:, 1], dtype=torch.float32))
     assert torch.all((y > 0.5) == torch.as_tensor(q[:, 1] > -np.pi / 2))
     # the twin of a pose lands on the other side

@@ -417,6 +417,8 @@ HEADS = ("coord", "heatmap", "regression")
 
 def build_network(cfg: NetConfig, geometry: LiftGeometry | None = None, out_mean=None, out_std=None) -> nn.Module:
     """The network ``cfg.head`` names; without ``geometry`` (loading a checkpoint) its buffers are placeholders."""
+    if cfg.twin_head and cfg.head != "coord":
+        raise ValueError(f"the twin head is built on the coord head only, not {cfg.head!r}")
     if cfg.head == "heatmap":
         return HeatmapPerspectiveGenerator(cfg, geometry or LiftGeometry.placeholder(cfg.n_views, cfg.n_points))
     if cfg.head == "coord":

@@ -447,7 +447,7 @@ def twin_accuracy(net, images: torch.Tensor, q2: torch.Tensor, batch: int = 256,
         k = keep[i:i + batch]
         with autocast(precision):
             _, p = net.forward_with_twin(normalize(to_input(images[i:i + batch])))
-        right += ((p > 0.5) == (q2[i:i + batch] > -np.pi / 2))[k].sum().item()
+        right += ((p > 0.5) == (twin_side_target(q2[i:i + batch]) > 0.5))[k].sum().item()
         n += int(k.sum())
     return right / max(n, 1)
 
