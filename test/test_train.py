@@ -302,11 +302,13 @@ def test_twin_head_learns_the_shoulder_side_and_warm_starts_from_a_plain_checkpo
     import torch
     import torch.nn.functional as F
 
-    from training.network import build_network, twin_side_target
+    from training.network import NetConfig, build_network, twin_side_target
     from training.train import TrainConfig, normalize, to_input, train, warm_start
 
     images, q, model, targets, plain_cfg, geometry, uv = _small_coord_setup(tiny_data)
     twin_cfg = replace(plain_cfg, twin_head=True, twin_hidden=16)
+    import json
+    assert NetConfig.from_dict(json.loads(json.dumps(twin_cfg.to_dict()))) == twin_cfg  # as a checkpoint keeps it
     with pytest.raises(ValueError, match="coord head only"):
         build_network(replace(twin_cfg, head="heatmap"), geometry)
     y = twin_side_target(torch.as_tensor(q[:, 1], dtype=torch.float32))

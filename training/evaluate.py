@@ -306,17 +306,15 @@ def onnx_vs_torch_ms(runtime, ckpt: Path | None, n: int = 50) -> dict:
 
         from .network import NetConfig, build_network
 
-        def config(d: dict) -> NetConfig:  # JSON lists back to the config's tuples
-            return NetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
         if ckpt is not None and Path(ckpt).is_file():
             state = torch.load(ckpt, weights_only=False)
-            net = build_network(config({"head": "regression", **state["cfg"]}))  # v0 checkpoints predate `head`
+            # v0 checkpoints predate `head`
+            net = build_network(NetConfig.from_dict({"head": "regression", **state["cfg"]}))
             net.load_state_dict(state["net"])
             res["torch_weights"] = "checkpoint"
         else:  # the checkpoint is not shipped: the same architecture (metadata), untrained; eager time is the same
             torch.manual_seed(0)
-            net = build_network(config(net_cfg))
+            net = build_network(NetConfig.from_dict(net_cfg))
             res["torch_weights"] = "same architecture (model metadata), untrained: the checkpoint is not shipped"
         net.eval()
         torch.set_num_threads(2)

@@ -61,6 +61,11 @@ class NetConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @staticmethod
+    def from_dict(d: dict) -> NetConfig:
+        """``to_dict``'s output, also after a JSON round trip (its lists back to the config's tuples)."""
+        return NetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
 
 class ResBlock(nn.Module):
     def __init__(self, cin: int, cout: int, stride: int):

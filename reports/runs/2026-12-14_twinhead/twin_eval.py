@@ -29,8 +29,7 @@ if mdir.exists():
     shutil.rmtree(mdir)
 shutil.copytree(base, mdir)
 state = torch.load(ckpt, weights_only=False)
-c = state["cfg"]
-cfg = NetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in c.items()})
+cfg = NetConfig.from_dict(state["cfg"])
 net = build_network(cfg)
 net.load_state_dict(state["net"])
 net.eval()
