@@ -8,7 +8,11 @@ pixels whose link label differs from the true pose's render, the scene held fixe
 a turn off and as many of the rest (every k-th), to see whether the readers fail where the
 adjusted twin is closest.
 
-Usage: PYTHONPATH=. python reports/runs/2026-12-14_limits/best_twin.py EST.npz PART NPARTS OUT.npz
+With OBJECTIVE ``colour`` the pixels whose colour changes by more than 8/255 are minimized instead
+(what the image shows, shading and outline), and every row also holds the adjusted twin's
+silhouette and colour counts.
+
+Usage: PYTHONPATH=. python reports/runs/2026-12-14_limits/best_twin.py EST.npz PART NPARTS OUT.npz [OBJECTIVE]
 """
 
 import sys
@@ -19,8 +23,11 @@ from scipy.optimize import minimize
 from armpose_ros.metadata import ModelMetadata
 from training.evaluate import TestRenderer, angle_errors
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from twin_pixels import diff  # noqa: E402
 
-def main(est: str, part: int, nparts: int, out: str):
+
+def main(est: str, part: int, nparts: int, out: str, objective: str = "label"):
     md = ModelMetadata.load("models/kr6r900sixx.json")
     d = np.load(est)
     qt, qe = d["qt"], d["q-1"]
@@ -42,11 +49,11 @@ def main(est: str, part: int, nparts: int, out: str):
     for i in ids:
         s = gen.make(int(i))
         cam, scene = grab["camera"], grab["scene"]
-        base = render(s["q"], cam, scene).mask
+        frame = render(s["q"], cam, scene)
+        k = {"label": 1, "colour": 2}[objective]
 
-        def cost(q, cam=cam, scene=scene, base=base):
-            m = render(np.clip(q, robot.lower, robot.upper), cam, scene).mask
-            return float((((m > 0) | (base > 0)) & (m != base)).sum())
+        def cost(q, cam=cam, scene=scene, frame=frame, k=k):
+            return float(diff(frame, render(np.clip(q, robot.lower, robot.upper), cam, scene))[k])
 
         tw = robot.shoulder_twin(s["q"])
         if tw is None:
@@ -57,10 +64,11 @@ def main(est: str, part: int, nparts: int, out: str):
         q1 = s["q"].copy()
         q1[0] += np.radians(1.5)
         c_t = cost(q1)
-        rows.append((i, i in set(wrong), c0, r.fun, c_t, s["visibility"][1]))
+        adjusted = diff(frame, render(np.clip(r.x, robot.lower, robot.upper), cam, scene))
+        rows.append((i, i in set(wrong), c0, r.fun, c_t, s["visibility"][1], *adjusted))
         print(rows[-1], flush=True)
     np.save(out, np.array(rows, dtype=float))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
+    main(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], *sys.argv[5:])
