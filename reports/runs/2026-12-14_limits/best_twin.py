@@ -24,7 +24,7 @@ from armpose_ros.metadata import ModelMetadata
 from training.evaluate import TestRenderer, angle_errors
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from twin_pixels import diff  # noqa: E402
+from twin_pixels import capture_scenes, diff  # noqa: E402
 
 
 def main(est: str, part: int, nparts: int, out: str, objective: str = "label"):
@@ -37,14 +37,7 @@ def main(est: str, part: int, nparts: int, out: str, objective: str = "label"):
     ids = np.concatenate([wrong, right])[part::nparts]
     ren = TestRenderer(md.tool.name, 5555001)
     gen, robot = ren.gen, md.robot
-    grab = {}
-    render = gen.renderer.render
-
-    def capture(q, camera, scene=None, link_frames=None):
-        grab.update(camera=camera, scene=scene)
-        return render(q, camera, scene, link_frames)
-
-    gen.renderer.render = capture
+    render, grab = capture_scenes(gen)
     rows = []
     for i in ids:
         s = gen.make(int(i))

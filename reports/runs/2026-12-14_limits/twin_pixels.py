@@ -27,10 +27,9 @@ def diff(a, b):
     return sil, lab, col
 
 
-def main(n: int, seed: int, out: str):
-    md = ModelMetadata.load("models/kr6r900sixx.json")
-    ren = TestRenderer(md.tool.name, seed)
-    gen, robot = ren.gen, md.robot
+def capture_scenes(gen):
+    """Wrap the generator's renderer so each image's camera and scene are kept (``grab``) for
+    rendering the same scene at other poses with the returned original ``render``."""
     grab = {}
     render = gen.renderer.render
 
@@ -39,6 +38,14 @@ def main(n: int, seed: int, out: str):
         return render(q, camera, scene, link_frames)
 
     gen.renderer.render = capture
+    return render, grab
+
+
+def main(n: int, seed: int, out: str):
+    md = ModelMetadata.load("models/kr6r900sixx.json")
+    ren = TestRenderer(md.tool.name, seed)
+    gen, robot = ren.gen, md.robot
+    render, grab = capture_scenes(gen)
     keys = ["wrist", "shoulder"] + [f"target_j{j + 1}" for j in range(6)]
     res = {k: np.full((n, 3), -1, dtype=np.int64) for k in keys}
     vis, qs, robot_px = np.zeros((n, 7)), np.zeros((n, 6)), np.zeros(n, dtype=np.int64)
