@@ -8,8 +8,8 @@ the arm posed and projected into the calibrated camera's crop, z-buffered, each 
 link and the camera-frame normal's x and y. It answers which map matches: a local comparison.
 
     PYTHONPATH=. python reports/runs/2026-12-14_verify/verify.py maps FIRST_SHARD N_SHARDS SCRATCH
-    PYTHONPATH=. python reports/runs/2026-12-14_verify/verify.py train MINUTES SCRATCH
-    PYTHONPATH=. python reports/runs/2026-12-14_verify/verify.py test EST.npz SEED SCRATCH
+    PYTHONPATH=. python reports/runs/2026-12-14_verify/verify.py train MINUTES SCRATCH [INIT.pt LR]
+    PYTHONPATH=. python reports/runs/2026-12-14_verify/verify.py test EST.npz SEED SCRATCH [CKPT.pt]
 
 Training images: run s20's 150k renders (`/work/data/s20_train`, seed 0); test: the 1000 fresh
 renders of seed 5 555 001 and the shipped model's estimates of them (`../2026-12-14_tail/`).
@@ -145,21 +145,29 @@ def to_input(images, A, B):
     return torch.from_numpy(x).float().div_(255.0).sub_(0.5).contiguous(memory_format=torch.channels_last)
 
 
-def cmd_train(minutes: float, scratch: str):
+def cmd_train(minutes: float, scratch: str, init: str | None = None, lr: float = 2e-3):
     import torch
 
     torch.manual_seed(0)
-    ds = [np.load(f) for f in sorted(glob.glob(f"{scratch}/verify_train_*.npz"))]
-    images, A, B = (np.concatenate([d[k] for d in ds]) for k in ("images", "A", "B"))
+    files = sorted(glob.glob(f"{scratch}/verify_train_*.npz"))
+    sizes = [len(np.load(f)["vis"]) for f in files]
+    images = np.empty((sum(sizes), SIZE, SIZE, 3), np.uint8)
+    A, B = (np.empty((sum(sizes), 3, SIZE, SIZE), np.uint8) for _ in range(2))
+    for f, o, k in zip(files, np.cumsum([0, *sizes]), sizes, strict=False):  # filled in place: no copy
+        with np.load(f) as d:
+            images[o : o + k], A[o : o + k], B[o : o + k] = d["images"], d["A"], d["B"]
     n = len(images)
     n_val = 2000
-    idx = np.random.default_rng(0).permutation(n)
-    val, tr = idx[:n_val], idx[n_val:]
+    # validation: the same 2000 pairs of the first two map files whatever was added after them
+    val = np.random.default_rng(0).permutation(sum(sizes[:2]))[:n_val]
+    tr = np.setdiff1d(np.arange(n), val)
     net = build().to(memory_format=torch.channels_last)
-    opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
+    if init:
+        net.load_state_dict(torch.load(init))
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     bs = 64
     steps_est = int(minutes * 60 * 150 / bs)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 2e-3, total_steps=steps_est, pct_start=0.1)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps_est, pct_start=0.1)
     rng = np.random.default_rng(1)
     lossf = torch.nn.BCEWithLogitsLoss()
     t0, step, log = time.time(), 0, []
@@ -202,11 +210,16 @@ def cmd_train(minutes: float, scratch: str):
                     flush=True,
                 )
     print("final val acc", evaluate(), "steps", step, f"{(time.time() - t0) / 60:.1f} min")
-    torch.save(net.state_dict(), f"{scratch}/verify.pt")
-    np.savetxt(f"{scratch}/verify_log.csv", np.array(log), delimiter=",", header="step,seconds,loss,val_acc")
+    torch.save(net.state_dict(), f"{scratch}/verify{'_more' if init else ''}.pt")
+    np.savetxt(
+        f"{scratch}/verify{'_more' if init else ''}_log.csv",
+        np.array(log),
+        delimiter=",",
+        header="step,seconds,loss,val_acc",
+    )
 
 
-def cmd_test(est: str, seed: int, scratch: str):
+def cmd_test(est: str, seed: int, scratch: str, ckpt: str = "verify.pt"):
     import torch
 
     from armpose_ros.preprocess import crop_and_resize
@@ -217,7 +230,7 @@ def cmd_test(est: str, seed: int, scratch: str):
     d = np.load(est)
     qt, qe, vis = d["qt"], d["q-1"], d["vis"]
     net = build().to(memory_format=torch.channels_last)
-    net.load_state_dict(torch.load(f"{scratch}/verify.pt"))
+    net.load_state_dict(torch.load(f"{scratch}/{ckpt}"))
     net.eval()
     ren = TestRenderer(md.tool.name, seed)
     q_out, p_out = qe.copy(), np.full(len(qt), np.nan)
@@ -252,7 +265,7 @@ def cmd_test(est: str, seed: int, scratch: str):
             f"swap when p < {thr}: {(has & (p_out < thr)).sum()} swaps, half turns {(e_t[:, 0] > 90).sum()}, "
             f"RMSE j1-3 {np.round(np.sqrt((e_t[:, :3] ** 2).mean(0)), 1)}"
         )
-    np.savez(f"{scratch}/verify_test_{seed}.npz", q_out=q_out, p=p_out)
+    np.savez(f"{scratch}/{ckpt[:-3]}_test_{seed}.npz", q_out=q_out, p=p_out)
     cells = [
         ("all", np.ones(len(qt), bool)),
         ("link 1 20-40 %", (vis[:, 1] >= 0.2) & (vis[:, 1] < 0.4)),
@@ -276,6 +289,6 @@ if __name__ == "__main__":
     if c == "maps":
         cmd_maps(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
     elif c == "train":
-        cmd_train(float(sys.argv[2]), sys.argv[3])
+        cmd_train(float(sys.argv[2]), sys.argv[3], *sys.argv[4:5], *[float(a) for a in sys.argv[5:6]])
     else:
-        cmd_test(sys.argv[2], int(sys.argv[3]), sys.argv[4])
+        cmd_test(sys.argv[2], int(sys.argv[3]), sys.argv[4], *sys.argv[5:6])
