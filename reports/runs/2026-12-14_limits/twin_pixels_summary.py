@@ -38,7 +38,7 @@ def main(paths):
                 t, e = d[twin][cell], d[f"target_j{j + 1}"][cell]
                 print(f"  joint {j + 1}, link {j + 1} {name_bin} visible: {cell.sum()} renders")
                 for k, name in enumerate(KINDS):
-                    le = (t[:, k] <= e[:, k]).mean() if cell.any() else np.nan
+                    le = (t[:, k] <= e[:, k]).mean()
                     print(
                         f"    {name:15s} twin median {np.median(t[:, k]):7.0f} (p10 {np.percentile(t[:, k], 10):6.0f})"
                         f"   target-sized error median {np.median(e[:, k]):6.0f}   twin <= target: {le:.0%}"

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from armpose_ros.metadata import ModelMetadata
-from armpose_ros.preprocess import crop_intrinsics
+from armpose_ros.preprocess import crop_camera
 
 SIZE = 128
 NOISE_DEG = np.array([3.0, 3.0, 4.0, 10.0, 10.0, 15.0])  # about the first stage's error, joints 1-6
@@ -43,15 +43,14 @@ class Drawer:
         order = np.argsort(S.frame_index, kind="stable")
         self.points, self.normals, fi = S.points[order], S.normals[order], S.frame_index[order]
         self.link = (S.link[order] + 1).astype(np.uint8) * 30
-        self.groups = [(f, np.flatnonzero(fi == f)) for f in np.unique(fi)]
-        self.groups = [(f, slice(g[0], g[-1] + 1)) for f, g in self.groups]
-        cam = md.camera
-        self.K = crop_intrinsics(cam.K, md.input.crop, (SIZE, SIZE))
-        self.T_bc = cam.T_base_camera
+        starts = np.searchsorted(fi, np.unique(fi))  # the points sorted by link frame: one slice each
+        self.groups = [(fi[a], slice(a, b)) for a, b in zip(starts, [*starts[1:], len(fi)], strict=True)]
+        cam = crop_camera(md.camera, md.input.crop, (SIZE, SIZE))
+        self.K, self.T_cb = cam.K, cam.T_camera_base
 
     def __call__(self, qs) -> np.ndarray:
         qs = np.atleast_2d(qs)
-        Tc = np.linalg.inv(self.T_bc) @ self.robot.link_frames(qs)  # (B, L, 4, 4): camera <- link
+        Tc = self.T_cb @ self.robot.link_frames(qs)  # (B, L, 4, 4): camera <- link
         out = np.zeros((len(qs), 3, SIZE, SIZE), np.uint8)
         P = len(self.points)
         for b in range(len(qs)):
