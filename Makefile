@@ -38,7 +38,7 @@ test: setup
 
 # the bundled demo bag (rendered once into data/bags/demo) replayed through the estimator with the shipped model
 demo: setup
-	$(PY) -m training.demo
+	$(PY) -m offline.bags.demo
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -75,7 +75,7 @@ Pipeline of :meth:`PoseFitter.fit` for one camera frame:
    is the robust weight of the points on the links the joint moves.  That covariance assumes
    independent point errors; a network's errors are correlated within an image, so its
    ``sigma_q`` comes out several times too small.  ``sigma_scale`` (per joint, measured on
-   fresh images by ``training.calibrate`` and shipped in the model metadata) corrects it, so
+   fresh images by ``offline.evaluation.calibrate`` and shipped in the model metadata) corrects it, so
    that the confidence is a probability that holds on the model's own errors.  Missing points give no
    information, corrupted ones get tiny weights, so either way the confidence of the joints
    they decide falls towards 0 while the other joints keep theirs: the fault monitor can

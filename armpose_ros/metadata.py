@@ -87,7 +87,7 @@ class FoveaModel:
 @dataclass(frozen=True)
 class FitCalibration:
     """Per fit mode, the factor per joint on the fitter's ``sigma_q`` that makes it match the model's errors
-    on fresh images (``training.calibrate``): the Gauss-Newton covariance assumes independent point errors,
+    on fresh images (``offline.evaluation.calibrate``): the Gauss-Newton covariance assumes independent point errors,
     a network's are correlated within an image.  ``images`` and ``seed``: the renders it was measured on."""
 
     sigma_scale: dict[str, tuple[float, ...]]

@@ -55,13 +55,16 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field, replace
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 
 import numpy as np
 from scipy.special import erf, erfinv
 
 from .fitting import DEFAULT_ANGLE_TOLERANCE
 from .kinematics import wrap_angle
+from .params import PARAMETERS, resolve
+
+_D = {k: p.default for k, p in PARAMETERS.items()}  # the node's defaults are the monitor's
 
 
 class Level(IntEnum):
@@ -69,6 +72,26 @@ class Level(IntEnum):
     WARN = 1
     ERROR = 2
     STALE = 3
+
+
+class Check(StrEnum):
+    """What the camera compared of a joint in the last update: the data a scorer or a display reads (published as
+    the joint status's ``check`` key), never the message's wording."""
+
+    WARN_AND_ERROR = "warn_and_error"  # against both thresholds
+    ERROR_ONLY = "error_only"  # too vague for the WARN threshold: against the ERROR one only
+    LOW_CONFIDENCE = "low_confidence"  # too vague for either: cannot be checked now
+    NO_ENCODER = "no_encoder"  # no encoder value at this image: not compared
+    STALE = "stale"  # no estimate, no encoder data or no images for too long
+
+
+class RaisedBy(StrEnum):
+    """What raised a joint's WARN or ERROR (``raised by`` key)."""
+
+    NONE = "none"  # the level is OK or STALE
+    CAMERA = "camera"  # the absolute thresholds: the discrepancy itself
+    STEP = "step"  # the step check: the encoder jumped and the camera did not follow
+    ENCODER_JUMP = "encoder_jump"  # the encoder's implausible jump alone; the camera does not confirm it (yet)
 
 
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
@@ -84,26 +107,45 @@ class MonitorConfig:
     joint_names: tuple[str, ...]
     warn_deg: tuple[float, ...]
     error_deg: tuple[float, ...]
-    persistence_s: float = 0.5
-    clear_fraction: float = 0.7
-    clear_time_s: float = 1.0
-    min_confidence: float = 0.99  # required P(|estimate error| < threshold) to check a threshold
+    persistence_s: float = _D["persistence_s"]
+    clear_fraction: float = _D["clear_fraction"]
+    clear_time_s: float = _D["clear_time_s"]
+    min_confidence: float = _D["min_confidence"]  # required P(|estimate error| < threshold) to check a threshold
     stale_after_s: float = 2.0
     confidence_tolerance_deg: float = float(np.degrees(DEFAULT_ANGLE_TOLERANCE))  # confidence = P(|error| < this)
     coverage_window_s: float = COVERAGE_WINDOW_S  # FaultMonitor.coverage: share of the frames this long checked
     # step check (None: off); thresholds on the change of the signed discrepancy (deg), >= STEP_OFF: off
     step_warn_deg: tuple[float, ...] | None = None
     step_error_deg: tuple[float, ...] | None = None
-    step_window_s: float = 0.5  # the recent window whose median is compared ...
-    step_baseline_s: float = 1.0  # ... with the median of this long before it
-    step_persistence_s: float = 0.3  # the change exceeds a step threshold this long before the level is raised
-    step_hold_s: float = 10.0  # a step alarm whose discrepancy does not come back clears after this long
+    step_window_s: float = _D["step_window_s"]  # the recent window whose median is compared ...
+    step_baseline_s: float = _D["step_baseline_s"]  # ... with the median of this long before it
+    step_persistence_s: float = _D["step_persistence_s"]  # the change exceeds a step threshold this long first
+    step_hold_s: float = _D["step_hold_s"]  # a step alarm whose discrepancy does not come back clears after this
     step_min_frames: int = 4  # frames needed in the recent window (twice that in the baseline)
-    step_min_confidence: float = 0.0  # frames whose joint confidence is below this are left out of the step check
-    step_encoder_fraction: float = 0.5  # the encoder itself must have jumped by this fraction of the step threshold
+    step_min_confidence: float = _D["step_min_confidence"]  # frames whose joint confidence is below this are left out
+    step_encoder_fraction: float = _D["step_encoder_fraction"]  # the encoder itself jumped by this x the threshold
     # an encoder jump of the step WARN threshold on the full-rate stream (``update``'s ``encoder_jump``) raises WARN
     # at once, whatever the camera says: between two samples 10 ms apart no arm moves like that
-    step_jump_warn: bool = False
+    step_jump_warn: bool = _D["step_jump_warn"]
+
+    @classmethod
+    def from_params(cls, p: dict, confidence_tolerance_deg: float | None = None) -> MonitorConfig:
+        """The monitor of the node's parameters ``p`` (:mod:`armpose_ros.params`; missing ones at their defaults):
+        the one mapping from parameters to settings, for the node and every offline tool."""
+        p = resolve(p)
+        tol = confidence_tolerance_deg
+        extra = {} if tol is None else {"confidence_tolerance_deg": float(tol)}
+        return cls(tuple(p["joint_names"]), tuple(float(x) for x in p["warn_threshold_deg"]),
+                   tuple(float(x) for x in p["error_threshold_deg"]), persistence_s=float(p["persistence_s"]),
+                   clear_fraction=float(p["clear_fraction"]), clear_time_s=float(p["clear_time_s"]),
+                   min_confidence=float(p["min_confidence"]),
+                   stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])),
+                   step_warn_deg=tuple(float(x) for x in p["step_warn_threshold_deg"]),
+                   step_error_deg=tuple(float(x) for x in p["step_error_threshold_deg"]),
+                   step_window_s=float(p["step_window_s"]), step_baseline_s=float(p["step_baseline_s"]),
+                   step_persistence_s=float(p["step_persistence_s"]), step_hold_s=float(p["step_hold_s"]),
+                   step_encoder_fraction=float(p["step_encoder_fraction"]), step_jump_warn=bool(p["step_jump_warn"]),
+                   step_min_confidence=float(p["step_min_confidence"]), **extra)
 
     def __post_init__(self):
         n = len(self.joint_names)
@@ -164,6 +206,9 @@ class JointReport:
     warn: float = np.nan
     error: float = np.nan
     checked: bool = False  # compared in the last update
+    check: Check = Check.STALE  # what was compared (see Check)
+    raised_by: RaisedBy = RaisedBy.NONE  # what raised a WARN or ERROR
+    held: bool = False  # a level raised before, held while the joint cannot be checked
     step: float = np.nan  # the step check's change of the discrepancy (NaN: not enough frames or off)
     step_level: Level = Level.OK  # the step check's own level (part of ``level``)
     step_event: tuple | None = None  # the last step alarm: (stamp, level, encoder jump rad, discrepancy change rad)
@@ -355,7 +400,7 @@ class _Joint:
     def judge(self, t: float, d: float, check_warn: bool, check_error: bool, has_encoder: bool, start: float,
               warn: float, error: float, cfg: MonitorConfig) -> tuple[Level, str]:
         """One frame of this joint: its level and why (``unchecked``, ``stale``, ``no_encoder`` or ``checked``).
-        The one place of the rules; :meth:`FaultMonitor.update` words the messages, ``training.tune_monitor``
+        The one place of the rules; :meth:`FaultMonitor.update` words the messages, ``offline.bags.tune_monitor``
         replays it joint by joint."""
         if not (check_warn or check_error):
             self.last_checked = t  # the joint was looked at: not stale, just not checkable
@@ -432,20 +477,25 @@ class FaultMonitor:
             common.update(step=st.step.value, step_level=step_lvl, step_event=st.step.event)
             if why == "unchecked":
                 msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"
-                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, **common)
+                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, check=Check.LOW_CONFIDENCE,
+                                  held=lvl != Level.OK, **common)
             elif why == "stale":
                 last = st.last_checked if st.last_checked is not None else self._start
                 rep = JointReport(name, lvl, f"no encoder value for {t - last:.1f} s (not compared)", checked=False,
-                                  **common)
+                                  check=Check.STALE, **common)
             elif why == "no_encoder":
                 rep = JointReport(name, lvl, _message(lvl) + "; no encoder value at this image (not compared)",
-                                  checked=False, **common)
+                                  checked=False, check=Check.NO_ENCODER, **common)
             else:
                 msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
-                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, **common)
+                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True,
+                                  check=Check.WARN_AND_ERROR if check_warn else Check.ERROR_ONLY, **common)
                 checked_warn[j], checked_error[j] = check_warn, True
+            if rep.level in (Level.WARN, Level.ERROR):
+                rep = replace(rep, raised_by=RaisedBy.CAMERA)
             if combined(rep.level, step_lvl) != rep.level:  # the step check decides the level
-                rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + rep.message)
+                rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + rep.message,
+                              raised_by=RaisedBy.ENCODER_JUMP if st.step.alone else RaisedBy.STEP)
             st.report = rep
             out.append(rep)
         self._checks.append((t, checked_warn, checked_error))
@@ -523,16 +573,6 @@ def _message(level: Level) -> str:
     return {Level.OK: "encoder agrees with the camera",
             Level.WARN: "encoder disagrees with the camera (WARN threshold exceeded)",
             Level.ERROR: "encoder disagrees with the camera (ERROR threshold exceeded): possible encoder fault"}[level]
-
-
-def step_fields(p: dict) -> dict:
-    """The step check's :class:`MonitorConfig` fields from the node's parameters (``step_*``)."""
-    return dict(step_warn_deg=tuple(float(x) for x in p["step_warn_threshold_deg"]),
-                step_error_deg=tuple(float(x) for x in p["step_error_threshold_deg"]),
-                step_window_s=float(p["step_window_s"]), step_baseline_s=float(p["step_baseline_s"]),
-                step_persistence_s=float(p["step_persistence_s"]), step_hold_s=float(p["step_hold_s"]),
-                step_encoder_fraction=float(p["step_encoder_fraction"]), step_jump_warn=bool(p["step_jump_warn"]),
-                step_min_confidence=float(p["step_min_confidence"]))
 
 
 class RateMeter:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .kinematics import wrap_angle
+
 JUMP_HISTORY = 3  # increments whose median velocity predicts the next one
 JUMP_MAX_GAP_S = 0.1  # no prediction across a longer gap between samples (a dropout's return is no jump)
 
@@ -56,7 +58,7 @@ def _jumps(t: np.ndarray, q: np.ndarray, t0: float, t1: float, max_gap_s: float)
     if len(t) < JUMP_HISTORY + 2:
         return out
     dt = np.diff(t)
-    dq = (np.diff(q, axis=0) + np.pi) % (2.0 * np.pi) - np.pi
+    dq = wrap_angle(np.diff(q, axis=0))
     good = (dt > 0) & (dt <= max_gap_s)
     v = dq / np.where(good, dt, np.nan)[:, None]
     # increment i (i >= JUMP_HISTORY) against the median velocity of increments i-3 .. i-1

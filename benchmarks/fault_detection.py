@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results"
 
-from training.scenario import KINDS, plan  # noqa: E402  (the run's plan)
+from offline.bags.scenario import KINDS, plan  # noqa: E402  (the run's plan)
 
 
 def params_file_overrides(path) -> dict:
@@ -46,7 +46,7 @@ def params_file_overrides(path) -> dict:
     against the node's declared names so a typo does not silently benchmark the defaults."""
     import yaml
 
-    from armpose_ros.ros.estimator_node import PARAMETERS
+    from armpose_ros.params import PARAMETERS
 
     try:
         d = yaml.safe_load(Path(path).read_text()) or {}
@@ -63,9 +63,9 @@ def run(args) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("MUJOCO_GL", "egl")
     from armpose_ros.replay import copy_bag
-    from armpose_ros.score import score
-    from training.bagrun import benchmark_model_and_out, recorded_otherwise, run_session, stale_recording
-    from training.scenario import build_bag, load_scenario
+    from offline.bags.bagrun import benchmark_model_and_out, recorded_otherwise, run_session, stale_recording
+    from offline.bags.scenario import build_bag, load_scenario
+    from offline.bags.score import score
 
     model, out = benchmark_model_and_out(args.estimator, args.model, args.out, RESULTS)
     overrides = params_file_overrides(args.params_file) if args.params_file else {}
@@ -162,7 +162,7 @@ def run(args) -> int:
         kept.append(str(dst))
     for b in s["bags"]:
         b["plots"] = [str(out / f"fault_detection_{Path(p).name}") for p in b["plots"] if Path(p) in plots]
-    from armpose_ros.score import write_report
+    from offline.bags.score import write_report
     md, js = write_report(s, out, "fault_detection")
     print(f"\n{md}\n{js}\nfull report with every bag's plots: {report_dir / 'fault_detection.md'}")
     c = s["criteria"]
@@ -185,8 +185,9 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=str(ROOT / "data" / "fault_detection"), help="bags, recordings, full report")
     ap.add_argument("--out", default=None, help="results folder (default: benchmarks/results, shipped model only)")
     ap.add_argument("--params-file", default=None,
-                    help="a ROS parameters YAML (e.g. config/monitor_quiet.yaml) over the node's defaults: a candidate "
-                         "threshold set; needs --out, since benchmarks/results is for the node's defaults")
+                    help="a ROS parameters YAML (e.g. an edited copy of config/estimator.yaml) over the node's "
+                         "defaults: a candidate threshold set; needs --out, since benchmarks/results is for the node's "
+                         "defaults")
     ap.add_argument("--keep-bags", action="store_true", help="keep the rendered image bags")
     ap.add_argument("--restart", action="store_true", help="replay bags that were replayed already")
     ap.add_argument("--reuse-bags", action="store_true",

@@ -44,14 +44,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from armpose_ros.fitting import PoseFitter, corrupt  # noqa: E402
+from armpose_ros.kinematics import wrap_angle  # noqa: E402
 
 MODES = {"paper": dict(mode="paper"), "refine": dict(mode="refine"),
          "refine, scipy solver": dict(mode="refine", refine_solver="scipy"),  # the LM refinement's reference
          "paper, own-link only": dict(mode="paper", downstream=False)}
-
-
-def wrap(a):
-    return np.remainder(a + np.pi, 2 * np.pi) - np.pi
 
 
 def timed_fits(fitter, clouds, repeats: int = 3, **kw):
@@ -76,8 +73,8 @@ def stats_ms(sec) -> dict:
 
 
 def bench_tool(tool: str, n_poses: int, seed: int) -> dict:
-    from training.reduction import load_selection
-    from training.robot_mesh import kr6
+    from offline.sim.reduction import load_selection
+    from offline.sim.robot_mesh import kr6
 
     desc, _t, _cloud = kr6(tool)
     model = desc.model
@@ -94,7 +91,7 @@ def bench_tool(tool: str, n_poses: int, seed: int) -> dict:
         f = PoseFitter(model, P0, lab, **kw)
         f.fit(noisy[0])  # warm-up
         res, sec = timed_fits(f, noisy)
-        E = np.degrees(np.array([wrap(r.q - qi) for r, qi in zip(res, q, strict=True)]))
+        E = np.degrees(np.array([wrap_angle(r.q - qi) for r, qi in zip(res, q, strict=True)]))
         S = np.degrees(np.array([r.sigma_q for r in res]))
         out["accuracy"][name] = {
             "rmse_deg": np.sqrt(np.mean(E ** 2, axis=0)).round(4).tolist(),
@@ -125,7 +122,7 @@ def bench_tool(tool: str, n_poses: int, seed: int) -> dict:
     # noise-free recovery
     nf = min(n_poses, 200)
     out["noise_free_max_error_rad"] = {
-        name: float(max(np.abs(wrap(PoseFitter(model, P0, lab, **kw).fit(clean[i]).q - q[i])).max()
+        name: float(max(np.abs(wrap_angle(PoseFitter(model, P0, lab, **kw).fit(clean[i]).q - q[i])).max()
                         for i in range(nf))) for name, kw in MODES.items()}
     # wrist hidden: link_5 and link_6 points replaced by garbage
     nw = min(n_poses, 200)
@@ -135,7 +132,7 @@ def bench_tool(tool: str, n_poses: int, seed: int) -> dict:
     out["wrist_corrupted"] = {}
     for name in ("paper", "refine"):
         res = [PoseFitter(model, P0, lab, **MODES[name]).fit(c) for c in bad]
-        E = np.degrees(np.array([wrap(r.q - qi) for r, qi in zip(res, q[:nw], strict=True)]))
+        E = np.degrees(np.array([wrap_angle(r.q - qi) for r, qi in zip(res, q[:nw], strict=True)]))
         out["wrist_corrupted"][name] = {
             "poses": nw, "rmse_deg": np.sqrt(np.mean(E ** 2, axis=0)).round(3).tolist(),
             "mean_confidence": np.mean([r.confidence for r in res], axis=0).round(3).tolist(),

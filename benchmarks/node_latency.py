@@ -45,9 +45,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from machine import cpu_name  # noqa: E402
 
+from armpose_ros.params import JOINTS as PARAM_JOINTS  # noqa: E402
+
 SHIPPED = ROOT / "models" / "kr6r900sixx.onnx"
 TARGET_P50_MS, TARGET_P99_MS = 20.0, 40.0
-JOINTS = [f"joint_a{i}" for i in range(1, 7)]
+JOINTS = list(PARAM_JOINTS)
 
 
 RENDERED_CACHE = ROOT / "data" / "bench" / "node_latency"
@@ -62,7 +64,7 @@ def render_images(n: int = 16) -> list[np.ndarray]:
 
     files = sorted(RENDERED_CACHE.glob("render_*.png"))
     if len(files) < n:
-        from training.evaluate import TestRenderer
+        from offline.evaluation.evaluate import TestRenderer
 
         RENDERED_CACHE.mkdir(parents=True, exist_ok=True)
         r = TestRenderer("gripper", RENDER_SEED)
@@ -76,7 +78,7 @@ def render_images(n: int = 16) -> list[np.ndarray]:
     return [cv2.cvtColor(cv2.imread(str(f), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for f in files[:n]]
 
 
-DEMO_BAG = ROOT / "data" / "bags" / "demo"  # made by `make demo` (training.demo)
+DEMO_BAG = ROOT / "data" / "bags" / "demo"  # made by `make demo` (offline.bags.demo)
 
 
 def sequence_images(bag: Path = DEMO_BAG, n: int = 64) -> list[np.ndarray]:
@@ -87,7 +89,7 @@ def sequence_images(bag: Path = DEMO_BAG, n: int = 64) -> list[np.ndarray]:
     from armpose_ros.image_decode import decode_image
 
     if not bag.exists():
-        sys.exit(f"no bag at {bag}: run `make demo` (or python -m training.demo) first")
+        sys.exit(f"no bag at {bag}: run `make demo` (or python -m offline.bags.demo) first")
     out = []
     with AnyReader([bag]) as r:
         cons = [c for c in r.connections if c.msgtype == "sensor_msgs/msg/Image"]
@@ -415,15 +417,16 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--rate", type=float, default=30.0)
-    from armpose_ros.ros.estimator_node import PARAMETERS
+    from armpose_ros.params import PARAMETERS
 
-    ap.add_argument("--threads", type=int, default=int(PARAMETERS["onnx_threads"][0]),
+    ap.add_argument("--threads", type=int, default=int(PARAMETERS["onnx_threads"].default),
                     help="onnxruntime intra-op threads (default: the node's)")
     ap.add_argument("--fit-mode", default="refine", choices=["paper", "refine"])
-    ap.add_argument("--scheduling", choices=["auto", "sequential", "pipelined"], default=PARAMETERS["scheduling"][0],
+    ap.add_argument("--scheduling", choices=["auto", "sequential", "pipelined"],
+                    default=PARAMETERS["scheduling"].default,
                     help="the node's scheduling parameter (default: the node's)")
     ap.add_argument("--overlap-fovea", choices=["on", "off"],
-                    default="on" if PARAMETERS["overlap_fovea"][0] else "off",
+                    default="on" if PARAMETERS["overlap_fovea"].default else "off",
                     help="the node's overlap_fovea parameter (default: the node's)")
     ap.add_argument("--reliability", default="reliable", choices=["best_effort", "reliable"],
                     help="the node's image subscription QoS (its image_reliability parameter)")

@@ -9,7 +9,7 @@ Measures, at the training input size of ``config/datagen.yaml`` (128x128 by defa
   labels, image noise / blur), with a per-stage breakdown;
 - the same with 2 processes running at once (the machine has 2 cores);
 - images/s at 640x480 with the full calibrated camera and full meshes (scenario bags);
-- optionally (``--generate N``) an end-to-end ``training.datagen.generate`` run with 2
+- optionally (``--generate N``) an end-to-end ``offline.sim.datagen.generate`` run with 2
   workers, including compression and writing of the shards, extrapolated to 50k images,
   and the dataset size on disk per 1000 images.
 
@@ -55,8 +55,8 @@ def _stats(rates) -> dict:
 
 
 def _generator(overrides=None, seed: int = 0):
-    from training.datagen import SampleGenerator, prepare
-    from training.randomization import load_config
+    from offline.sim.datagen import SampleGenerator, prepare
+    from offline.sim.randomization import load_config
 
     cfg = load_config(ROOT / "config" / "datagen.yaml", overrides)
     return SampleGenerator(prepare(cfg), seed), cfg
@@ -75,8 +75,8 @@ def single_process(n_frames: int) -> dict:
 
 def breakdown(gen, n: int = 200) -> dict:
     """Mean ms per image of each stage (same work as make(), timed separately)."""
-    from training.randomization import degrade_image, jitter_camera, sample_scene
-    from training.render import link_visibility
+    from offline.sim.randomization import degrade_image, jitter_camera, sample_scene
+    from offline.sim.render import link_visibility
 
     cfg = gen.cfg
     t = dict(pose=0.0, camera_and_scene=0.0, render=0.0, visibility=0.0, noise_blur=0.0)
@@ -142,7 +142,7 @@ def full_resolution(n_frames: int) -> dict:
 
 
 def end_to_end(n: int, workers: int = 2) -> dict:
-    from training.datagen import generate
+    from offline.sim.datagen import generate
 
     with tempfile.TemporaryDirectory() as d:
         t = time.time()
@@ -186,7 +186,8 @@ def write(results: dict):
         f"{k} {v}" for k, v in s["breakdown_ms"].items()) + "."]
     e = results.get("end_to_end")
     if e:
-        lines += ["", f"End to end (`training.datagen.generate`, {e['workers']} workers, shards of {e['shard_size']} "
+        lines += ["", f"End to end (`offline.sim.datagen.generate`, {e['workers']} workers, "
+                  f"shards of {e['shard_size']} "
                   f"compressed npz, zlib level 3): {e['images']} images in {e['wall_seconds']} s = "
                   f"{e['images_per_second']} images/s, so 50k images take ~{e['extrapolated_50k_minutes']} min "
                   f"(extrapolated; target < 10 min). Size on disk: {e['bytes_per_1000_images'] / 1e6:.1f} MB per "
@@ -206,7 +207,8 @@ def main(argv=None) -> int:
     ap.add_argument("--full", type=int, default=150, help="images at 640x480 (0: skip)")
     ap.add_argument("--generate", type=int, default=0, help="end-to-end generation of N images (0: skip)")
     ap.add_argument("--cli-50k", default=None, metavar="SECONDS,MB",
-                    help="record a separately measured run of `python -m training.datagen --count 50000 --workers 2` "
+                    help="record a separately measured run of "
+                         "`python -m offline.sim.datagen --count 50000 --workers 2` "
                          "(wall seconds and MB on disk)")
     a = ap.parse_args(argv)
     import mujoco
@@ -227,7 +229,7 @@ def main(argv=None) -> int:
         print("end to end:", results["end_to_end"])
     if a.cli_50k:
         sec, mb = (float(x) for x in a.cli_50k.split(","))
-        results["cli_50k"] = {"command": "python -m training.datagen --out data/train --count 50000 --workers 2 "
+        results["cli_50k"] = {"command": "python -m offline.sim.datagen --out data/train --count 50000 --workers 2 "
                                          "--seed 0", "wall_seconds": sec, "minutes": round(sec / 60, 2), "mb": mb}
     results["machine"]["load_after"] = [round(x, 2) for x in os.getloadavg()]
     write(results)

@@ -6,7 +6,7 @@ shipped model; the node's memory and processing rate over time.
 
 The bag (``config/scenarios/soak.yaml``: 20 s of healthy smooth motion, 640x480 rgb8 at 30 Hz) is
 rendered once into ``data/bags/soak``.  The node runs as a child process (``python -m
-training.bagrun node``, the real ``EstimatorNode``) so that its own memory is measured; the replay
+offline.bags.bagrun node``, the real ``EstimatorNode``) so that its own memory is measured; the replay
 loops with ``--shift-stamps`` semantics (header stamps keep increasing, as from a live camera).
 Every ``--sample-s`` seconds: the node's RSS (``/proc/<pid>/status`` VmRSS) and, from its
 pipeline status on /diagnostics, the processing rate, frames processed / dropped and latency.
@@ -166,9 +166,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from training.bagrun import Session, benchmark_model_and_out
-    from training.demo import ensure_bag
-    from training.scenario import load_scenario
+    from offline.bags.bagrun import Session, benchmark_model_and_out
+    from offline.bags.demo import ensure_bag
+    from offline.bags.scenario import load_scenario
 
     model, out = benchmark_model_and_out(a.estimator, a.model, a.out, RESULTS)
     bag, _ = ensure_bag(a.scenario, Path(a.bag), a.workers)

@@ -1,4 +1,4 @@
-# Synthetic training data (python -m training.datagen): rendering and domain randomization.
+# Synthetic training data (python -m offline.sim.datagen): rendering and domain randomization.
 # Ranges are [low, high], sampled uniformly per image. Every randomization section has an
 # `enabled` switch; disabled, it falls back to a fixed nominal value (nominal KUKA colours,
 # a plain grey room, two fixed lights, no distractors, the calibrated camera, a clean image).
@@ -17,7 +17,7 @@ render:
   visibility_samples: 200   # surface samples per link for the visibility labels
   supersample: 1            # 2: render at 2x and area-average down, anti-aliased like the runtime's resize of a
                             # real 640x480 frame (masks, depth: one sample per pixel; ~0.6x the speed); the shipped
-                            # model's data uses 2 (training.pipeline)
+                            # model's data uses 2 (offline.learn.pipeline)
   max_distractors: 16       # object slots in the scene (count[1] + occluders[1] must fit)
 
 poses:

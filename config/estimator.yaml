@@ -40,7 +40,7 @@ armpose_estimator:
     # beyond its constant-velocity prediction) and the median signed discrepancy of the last step_window_s moves by the
     # threshold from its median over the step_baseline_s before, for step_persistence_s. It clears when
     # the encoder jumps back, or after step_hold_s (the event stays in "last step alarm"). 180: off
-    # (ERROR: WARN only). Chosen on 12 bags of another seed (reports/runs/2026-12-13_step/README.md;
+    # (ERROR: WARN only). Chosen on 12 bags of another seed (docs/performance.md, run step;
     # the held-out result: benchmarks/results/fault_detection.md). The wrist's step check warns only:
     # its camera reading is too loose to call an ERROR on.
     step_warn_threshold_deg: [3.0, 3.0, 3.0, 5.0, 5.0, 180.0]
@@ -63,7 +63,7 @@ armpose_estimator:
 
     # Runtime.
     # onnxruntime intra-op threads; they do not busy-wait between frames (benchmarks/node_latency.py,
-    # shipped model, on the Xeon of the first sessions: end-to-end p50 19 ms with 2 threads, 22 ms with 1;
+    # shipped model, on the Intel Xeon of 2026-12-13: end-to-end p50 19 ms with 2 threads, 22 ms with 1;
     # 48 ms with 2 spinning threads).
     onnx_threads: 2
     # While the wrist stands nearly still, the wrist fovea is read at the previous frame's anchor beside

@@ -4,24 +4,68 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 os.environ.setdefault("ROS_PYTHON_CHECK_FIELDS", "1")
 
+import importlib.util  # noqa: E402
+import inspect  # noqa: E402
+import re  # noqa: E402
+from pathlib import Path  # noqa: E402
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+# what only the offline requirements bring (requirements-train.txt): a test that imports it is marked ``offline``
+OFFLINE_LIBS = "offline|torch|mujoco|trimesh|onnx|matplotlib|xacro|yourdfpy|rtbdata"
+OFFLINE_IMPORT = re.compile(rf"^\s*(?:from|import)\s+(?:{OFFLINE_LIBS})\b", re.M)
+OFFLINE_DIR = Path(__file__).resolve().parent / "offline"
+
+
+def _have_offline() -> bool:
+    try:
+        return all(importlib.util.find_spec(m) is not None for m in ("torch", "mujoco", "trimesh"))
+    except ImportError:
+        return False
+
+
+HAVE_OFFLINE = _have_offline()
+# with the runtime's requirements alone, test/offline/ cannot even be imported: leave it out (and say so)
+collect_ignore = [] if HAVE_OFFLINE else ["offline"]
+
+
+def pytest_report_header(config):
+    if not HAVE_OFFLINE:
+        return "offline requirements missing: test/offline/ not collected; run with -m 'not offline'"
+
+
+def needs_offline(func) -> bool:
+    """The function's own source imports an offline module or library."""
+    try:
+        return bool(OFFLINE_IMPORT.search(inspect.getsource(func)))
+    except (OSError, TypeError):
+        return False
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark ``offline`` every test under test/offline/, and every other test that (or any of whose fixtures) imports
+    offline code: ``pytest -m "not offline"`` then runs with the runtime's requirements alone."""
+    for item in items:
+        path = Path(str(item.fspath)).resolve()
+        defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+        if OFFLINE_DIR in path.parents or needs_offline(getattr(item, "function", None)) or any(
+                needs_offline(d.func) for name in item.fixturenames for d in defs.get(name, ())):
+            item.add_marker(pytest.mark.offline)
+
 
 @pytest.fixture(scope="session")
-def kr6_desc():
-    from armpose_ros.description import load_description
-    return load_description()
-
-
-@pytest.fixture(scope="session")
-def kr6_model(kr6_desc):
-    return kr6_desc.model
+def kr6_model():
+    """The KR6's kinematics as the runtime has them: from the shipped model's metadata (no URDF tools needed; the
+    metadata was written from the URDF, and test_kinematics checks both against the robot's facts)."""
+    from armpose_ros.metadata import ModelMetadata
+    from armpose_ros.paths import data_file
+    return ModelMetadata.load(data_file("models", "kr6r900sixx.json")).robot
 
 
 @pytest.fixture(scope="session", params=["none", "gripper"])
 def kr6_cloud(request):
-    from training.robot_mesh import kr6
+    from offline.sim.robot_mesh import kr6
     return kr6(request.param)
 
 
@@ -50,9 +94,9 @@ def tiny_model(tmp_path_factory):
     from armpose_ros.paths import data_file
     from armpose_ros.preprocess import workspace_crop
     from armpose_ros.viewpoints import default_viewpoints, stack_T_V, to_viewpoints
-    from training.export import build_metadata, export_onnx
-    from training.network import NetConfig, PerspectiveGenerator
-    from training.robot_mesh import kr6
+    from offline.learn.export import build_metadata, export_onnx
+    from offline.learn.network import NetConfig, PerspectiveGenerator
+    from offline.sim.robot_mesh import kr6
 
     desc, tool, cloud = kr6("gripper")
     idx = np.arange(0, len(cloud.P_initial), 211)

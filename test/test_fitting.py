@@ -4,7 +4,6 @@ import pytest
 
 from armpose_ros.fitting import FitResult, PoseFitter, corrupt
 from armpose_ros.viewpoints import default_viewpoints, stack_T_V, to_viewpoints
-from training.reduction import farthest_points
 
 DEG = np.pi / 180
 
@@ -16,7 +15,8 @@ def wrap(a):
 @pytest.fixture(scope="module", params=["none", "gripper"])
 def kp(request):
     """A deterministic keypoint set: 30 well spread points per moving link, 4 on the base."""
-    from training.robot_mesh import kr6
+    from offline.sim.reduction import farthest_points
+    from offline.sim.robot_mesh import kr6
 
     desc, _tool, cloud = kr6(request.param)
     m = desc.model
@@ -192,7 +192,7 @@ def test_optimizer_drops_outliers_until_below_threshold(kp, rng):
 
 
 def test_bare_flange_joint_6_is_less_confident(rng):
-    from training.robot_mesh import kr6
+    from offline.sim.robot_mesh import kr6
 
     conf = {}
     for tool in ("none", "gripper"):

@@ -2,7 +2,6 @@
 import numpy as np
 import pytest
 
-from armpose_ros.description import load_description
 from armpose_ros.kinematics import RobotModel
 
 # standard DH (a, alpha, d, theta offset, theta sign) from the robot facts file
@@ -86,7 +85,7 @@ def test_dense_cloud_labels_every_link(kr6_cloud):
 
 def test_tool_breaks_joint6_symmetry():
     """Rotating joint 6 must move the default tool's points but barely the bare flange's."""
-    from training.robot_mesh import kr6
+    from offline.sim.robot_mesh import kr6
     for name, expect_large in (("gripper", True), ("none", False)):
         desc, _tool, cloud = kr6(name)
         sel = cloud.labels == desc.model.link_index["link_6"]
@@ -113,13 +112,30 @@ def test_model_roundtrip_through_dict(kr6_model, rng):
     assert m2.joint_names == kr6_model.joint_names
 
 
+def test_the_shipped_metadatas_kinematics_are_the_urdfs(kr6_model, rng):
+    """The runtime's robot (the model metadata, which the tests above check against the robot's facts) is the
+    URDF's."""
+    from offline.sim.description import load_description
+
+    urdf = load_description().model
+    assert urdf.joint_names == kr6_model.joint_names
+    np.testing.assert_allclose(urdf.lower, kr6_model.lower, atol=0)
+    np.testing.assert_allclose(urdf.upper, kr6_model.upper, atol=0)
+    q = urdf.random_poses(200, rng)
+    np.testing.assert_allclose(urdf.link_frames(q), kr6_model.link_frames(q), atol=1e-12)
+
+
 def test_missing_urdf_names_the_path(tmp_path):
+    from offline.sim.description import load_description
+
     p = tmp_path / "nope.urdf"
     with pytest.raises(FileNotFoundError, match="nope.urdf"):
         load_description(p)
 
 
 def test_urdf_with_missing_joint_names_it(tmp_path):
+    from offline.sim.description import load_description
+
     urdf = tmp_path / "two.urdf"
     urdf.write_text("""<robot name="two"><link name="base_link"/><link name="l1"/>
       <joint name="joint_a1" type="revolute"><parent link="base_link"/><child link="l1"/>
@@ -132,6 +148,8 @@ def test_urdf_with_missing_joint_names_it(tmp_path):
 
 def test_user_urdf_with_package_uri(tmp_path):
     """A user's URDF with package:// meshes resolves through package_dirs."""
+    from offline.sim.description import load_description
+
     (tmp_path / "pkg" / "meshes").mkdir(parents=True)
     import trimesh
     trimesh.creation.box(extents=(0.1, 0.1, 0.1)).export(tmp_path / "pkg" / "meshes" / "b.stl")

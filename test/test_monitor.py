@@ -251,7 +251,7 @@ def test_rate_meter_and_window():
 def test_the_wrist_twin_is_not_an_alarm_but_a_single_joint_offset_still_is():
     """The camera cannot tell q from its wrist flip (same flange and tool): an estimate that read the twin agrees
     with a healthy encoder; a 15 deg offset on joint 5 (ERROR at 12) is still an ERROR on joint 5 alone."""
-    from training.robot_mesh import kr6
+    from offline.sim.robot_mesh import kr6
 
     robot = kr6("gripper")[0].model
     assert robot.has_wrist_flip
@@ -287,7 +287,7 @@ def test_the_shoulder_twin_is_not_an_alarm_but_a_stuck_joint_1_still_is():
     """A single image with link 1 hidden is read as q or as its shoulder near-twin (q1 + 180, -180 - q2, -q3):
     an estimate that read the twin agrees with a healthy encoder; a stuck joint 1 encoder is still an ERROR on
     joint 1 alone."""
-    from training.robot_mesh import kr6
+    from offline.sim.robot_mesh import kr6
 
     robot = kr6("gripper")[0].model
 
@@ -412,7 +412,7 @@ def test_the_twin_is_found_with_the_wrist_read_badly_and_near_a_limit():
     reading: the sum of the discrepancies decides (the largest was the wrist's, the same for both), and a twin a
     little outside a limit is put on it rather than dropped."""
     from armpose_ros.monitor import nearest_twin
-    from training.robot_mesh import kr6
+    from offline.sim.robot_mesh import kr6
 
     robot = kr6("gripper")[0].model
     enc = np.radians([133.4, -190.0, 97.8, 60.9, -91.4, 73.3])

@@ -210,8 +210,9 @@ def ros(ros_env):
 
 @pytest.fixture(scope="module")
 def robot_and_camera():
-    from armpose_ros.description import load_description
-    return load_description().model, CameraModel.from_yaml(data_file("config", "camera.yaml"))
+    from armpose_ros.metadata import ModelMetadata
+    return (ModelMetadata.load(data_file("models", "kr6r900sixx.json")).robot,
+            CameraModel.from_yaml(data_file("config", "camera.yaml")))
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from armpose_ros.ros.estimator_node import NODE_NAME, PARAMETERS
+from armpose_ros.params import NODE_NAME, PARAMETERS
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -23,7 +23,7 @@ def test_params_file_matches_the_declared_parameters():
     params = d[NODE_NAME]["ros__parameters"]
     assert set(params) == set(PARAMETERS)
     for name, value in params.items():
-        default = PARAMETERS[name][0]
+        default = PARAMETERS[name].default
         assert type(value) is type(default), f"{name}: {value!r} in the file, {default!r} declared"
         assert value == default, f"{name}: the file and the declared default disagree"
 

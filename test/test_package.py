@@ -25,6 +25,10 @@ def test_colcon_build_installs_share_and_index(colcon_install):
     assert (share / "package.xml").is_file()
     assert (share / "config" / "camera.yaml").is_file()
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / "armpose_ros").is_file()
+    # the runtime alone is installed: the offline tools and the tests stay in the source tree
+    site = list(prefix.glob("lib/python3*/site-packages"))
+    assert site and (site[0] / "armpose_ros" / "params.py").is_file()
+    assert not (site[0] / "offline").exists() and not (site[0] / "test").exists()
     code = ("from ament_index_python.packages import get_package_share_directory as g, get_packages_with_prefixes as p;"
             "import sys; print(g('armpose_ros')); assert 'armpose_ros' in p()")
     env = dict(os.environ, AMENT_PREFIX_PATH=str(prefix))

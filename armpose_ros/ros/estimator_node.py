@@ -40,87 +40,29 @@ from ..dds import use_package_dds_profile
 from ..estimator import Estimator, ModelError
 from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
-from ..monitor import COVERAGE_WINDOW_S, FaultMonitor, JointReport, Level, MonitorConfig, RateMeter, Window, step_fields
+from ..monitor import (
+    COVERAGE_WINDOW_S,
+    Check,
+    FaultMonitor,
+    JointReport,
+    Level,
+    MonitorConfig,
+    RaisedBy,
+    RateMeter,
+    Window,
+)
+from ..params import NODE_NAME, PARAMETERS
 from ..paths import SOURCE_ROOT, data_file, share_dir
 from ..scheduling import MODES as SCHEDULING_MODES
 from ..scheduling import Scheduler
 from ..sync import EncoderBuffer
 
-NODE_NAME = "armpose_estimator"
 DEFAULT_MODEL = ("models", "kr6r900sixx.onnx")
 DEFAULT_CAMERA = ("config", "camera.yaml")
-JOINTS = ["joint_a1", "joint_a2", "joint_a3", "joint_a4", "joint_a5", "joint_a6"]
 STAGES = ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish")  # wait: arrival to a worker taking it
 LEVEL_BYTES = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN,
                Level.ERROR: DiagnosticStatus.ERROR, Level.STALE: DiagnosticStatus.STALE}
 
-# name -> (default, description); read once at start-up (read-only)
-PARAMETERS: dict[str, tuple[object, str]] = {
-    "model_path": ("", "ONNX model of the perspective generator (its .json metadata beside it); empty: "
-                       "models/kr6r900sixx.onnx in the installed share folder, else the source tree"),
-    "camera_config": ("", "camera_calibration YAML with an extrinsics block; empty: config/camera.yaml "
-                          "(share folder, else source tree). Must match the camera the model was trained for"),
-    "robot_name": ("kuka_kr6r900sixx", "robot name the model metadata must carry (empty: do not check)"),
-    "joint_names": (JOINTS, "the robot's joints in the model's order; the names published on ~/joint_states"),
-    "encoder_joint_names": (JOINTS, "names of the same joints (same order) in the incoming joint_states"),
-    "base_frame": ("base_link", "frame_id of ~/points (the robot base frame)"),
-    "hardware_id": ("kuka_kr6r900sixx", "hardware_id of the diagnostic statuses"),
-    "sync_tolerance_s": (0.05, "encoder samples at most this far (s) from an image stamp are used; images "
-                               "without any are estimated but not compared"),
-    "sync_wait_s": (0.02, "when no encoder sample newer than an image stamp has arrived yet, wait this long (s) "
-                          "for one before using the newest sample"),
-    "encoder_history_s": (2.0, "seconds of joint states kept for pairing with image stamps"),
-    "warn_threshold_deg": ([19.0, 30.0, 160.0, 179.0, 130.0, 100.0],
-                           "per-joint WARN threshold of |estimate - encoder| (deg)"),
-    "error_threshold_deg": ([28.0, 40.0, 180.0, 180.0, 180.0, 175.0],
-                            "per-joint ERROR threshold of |estimate - encoder| (deg)"),
-    "step_warn_threshold_deg": ([3.0, 3.0, 3.0, 5.0, 5.0, 180.0],
-                                "step check, per joint: WARN when the encoder jumps and the signed discrepancy changes "
-                                "by this much (deg; 180: off)"),
-    "step_error_threshold_deg": ([8.0, 8.0, 8.0, 180.0, 180.0, 180.0],
-                                 "step check, per joint: ERROR when the discrepancy changes by this much (deg; 180: "
-                                 "WARN only)"),
-    "step_window_s": (0.5, "step check: the median discrepancy of this recent window (s) ..."),
-    "step_baseline_s": (2.0, "... is compared with its median over this long (s) before it"),
-    "step_persistence_s": (0.3, "step check: the change must exceed its threshold this long (s)"),
-    "step_hold_s": (1.5, "step check: an alarm whose encoder does not jump back clears after this long (s); the "
-                         "event stays in the joint status's 'last step alarm'"),
-    "step_encoder_fraction": (0.5, "step check: the encoder itself must jump by this fraction of the threshold "
-                                   "between two joint_states samples (beyond its constant-velocity prediction); a "
-                                   "jump of the camera's reading alone is not an encoder fault"),
-    "step_jump_warn": (True, "step check: an encoder jump of the step WARN threshold between two joint_states "
-                             "samples (10 ms at 100 Hz; beyond its constant-velocity prediction) raises WARN at once, "
-                             "whatever the camera says (no arm moves like that); the camera may make it an ERROR"),
-    "step_min_confidence": (0.0, "step check: frames whose joint confidence is below this are left out"),
-    "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),
-    "clear_fraction": (0.7, "hysteresis: a level clears when the discrepancy is below this fraction of its "
-                            "threshold ..."),
-    "clear_time_s": (1.0, "... for this long (s)"),
-    "min_confidence": (0.99, "a threshold is checked only while the estimate's calibrated probability of an "
-                             "error below that threshold is at least this; a joint with neither threshold checkable "
-                             "says 'cannot be checked now (low confidence)' and is never raised (a level raised "
-                             "before is held until a check clears it)"),
-    "diagnostics_period_s": (1.0, "period of /diagnostics (s); a level change is published at once"),
-    "encoder_timeout_s": (1.0, "no joint_states for this long (s): joint statuses STALE"),
-    "image_timeout_s": (2.0, "no images for this long (s): pipeline and joint statuses STALE"),
-    "input_problem_hold_s": (5.0, "an input problem (bad image, bad joint_states, ...) keeps the pipeline at "
-                                  "WARN for this long (s)"),
-    "onnx_threads": (2, "onnxruntime intra-op threads of each network (they do not busy-wait between frames)"),
-    "overlap_fovea": (True, "while the wrist stands nearly still, read the wrist fovea at the previous frame's "
-                            "anchor beside the first stage (two cores at once) and keep it only if this frame's "
-                            "first stage agrees within 1 cm; false: always one after the other"),
-    "scheduling": ("auto", "'sequential': one frame at a time (the lowest latency while a frame's work fits in the "
-                           "camera period); 'pipelined': two worker threads, the first network reads frame k+1 "
-                           "while frame k's fovea and fit run (keeps up with a faster camera); 'auto': one frame "
-                           "at a time, pipelined while images are being dropped"),
-    "fit_mode": ("refine", "pose fitting: 'paper' (estimator + optimizer) or 'refine' (plus robust joint "
-                           "least squares)"),
-    "image_reliability": ("reliable", "QoS reliability of the image subscription: reliable (default camera "
-                                      "drivers; Fast DDS loses most large frames over best effort) or best_effort "
-                                      "(needed for a best-effort publisher)"),
-    "publish_debug_image": (True, "publish ~/debug_image, the operator overlay (only drawn while subscribed)"),
-    "publish_points": (True, "publish ~/points, the predicted cloud (only built while subscribed)"),
-}
 
 
 @dataclass
@@ -261,8 +203,8 @@ class EstimatorNode(Node):
     # --- parameters and setup -----------------------------------------------------------
     def _declare_all(self) -> dict:
         out = {}
-        for name, (default, description) in PARAMETERS.items():
-            out[name] = self._declare(name, default, description)
+        for name, p in PARAMETERS.items():
+            out[name] = self._declare(name, p.default, p.description)
         # a params file or override naming a parameter this node does not have (a typo, or one renamed such as
         # 'pipelined' -> 'scheduling') would be ignored without a word; rclpy keeps them in _parameter_overrides
         given = set(getattr(self, "_parameter_overrides", {})) - set(getattr(self, "_parameters", {}))
@@ -328,11 +270,7 @@ class EstimatorNode(Node):
             if names != self.joint_names:
                 raise RuntimeError(f"the estimator's joints {names} differ from the joint_names parameter "
                                    f"{self.joint_names}")
-            cfg = MonitorConfig(tuple(self.joint_names), tuple(p["warn_threshold_deg"]),
-                                tuple(p["error_threshold_deg"]), float(p["persistence_s"]),
-                                float(p["clear_fraction"]), float(p["clear_time_s"]), float(p["min_confidence"]),
-                                stale_after_s=max(float(p["encoder_timeout_s"]), float(p["persistence_s"])),
-                                confidence_tolerance_deg=confidence_tolerance_deg(estimator), **step_fields(p))
+            cfg = MonitorConfig.from_params(p, confidence_tolerance_deg(estimator))
             robot = getattr(estimator, "robot", None)
             # poses a single image is read as either way (the wrist's flip, the shoulder's near-twin): compare the
             # encoder with the nearest one
@@ -680,6 +618,7 @@ class EstimatorNode(Node):
         cov_w, cov_e = self.monitor.coverage() if self.monitor is not None else (nan, nan)
         window = f"{self.monitor.config.coverage_window_s if self.monitor is not None else COVERAGE_WINDOW_S:g}"
         for j, (name, r) in enumerate(zip(self.joint_names, reports, strict=True)):
+            check, raised_by, held = Check.STALE, RaisedBy.NONE, False
             if not self.ready:
                 level, msg = Level.STALE, f"no estimate: the pipeline is not running ({self.setup_error})"
             elif images_stale:
@@ -689,12 +628,13 @@ class EstimatorNode(Node):
                 level, msg = Level.STALE, ("no encoder data (joint_states) received yet" if not math.isfinite(enc_age)
                                            else f"no encoder data (joint_states) for {enc_age:.1f} s")
             else:
-                level, msg = r.level, r.message
+                level, msg, check, raised_by, held = r.level, r.message, r.check, r.raised_by, r.held
             values = [("encoder (deg)", _deg(r.encoder)), ("estimate (deg)", _deg(r.estimate)),
                       ("discrepancy (deg)", _deg(r.discrepancy)), ("warn threshold (deg)", _deg(r.warn)),
                       ("error threshold (deg)", _deg(r.error)), ("confidence", _num(r.confidence, 3)),
                       ("min confidence", _num(self.monitor.config.min_confidence if self.monitor else math.nan, 3)),
                       ("checked", "true" if r.checked else "false"),
+                      ("check", check.value), ("raised by", raised_by.value), ("held", "true" if held else "false"),
                       ("discrepancy change (deg)", _deg(r.step)),
                       ("step warn threshold (deg)", _deg(self.monitor.step_warn[j] if self.monitor else math.nan)),
                       ("step error threshold (deg)", _deg(self.monitor.step_error[j] if self.monitor else math.nan)),
@@ -706,21 +646,22 @@ class EstimatorNode(Node):
         # --- pipeline
         problems = self._active_problems(now)
         if not self.ready:
-            level, msg = Level.ERROR, f"not estimating: {self.setup_error}"
+            state, level, msg = "not_estimating", Level.ERROR, f"not estimating: {self.setup_error}"
         elif self._warming:
-            level, msg = Level.STALE, ("starting: compiling the pose fit (once after an install, under a minute; "
-                                       "loaded from numba's cache after)")
+            state, level, msg = "starting", Level.STALE, ("starting: compiling the pose fit (once after an install, "
+                                                          "under a minute; loaded from numba's cache after)")
         elif images_stale:
             topic = self._image_sub.topic_name
-            level, msg = Level.STALE, (f"no image received yet on {topic}" if image_age is None
-                                       else f"no images on {topic} for {image_age:.1f} s")
+            state, level, msg = "no_images", Level.STALE, (f"no image received yet on {topic}" if image_age is None
+                                                           else f"no images on {topic} for {image_age:.1f} s")
         elif enc_stale:
-            level, msg = Level.WARN, f"no encoder data on {self._joint_sub.topic_name}: estimating, not comparing"
+            state, level, msg = ("no_encoder", Level.WARN,
+                                 f"no encoder data on {self._joint_sub.topic_name}: estimating, not comparing")
         elif problems:
-            level, msg = Level.WARN, problems[0][1].message
+            state, level, msg = "input_problem", Level.WARN, problems[0][1].message
         else:
-            level, msg = Level.OK, f"running at {self._proc_rate.rate(now):.1f} Hz"
-        values = [("model", self.model_name or "none"), ("model path", self.model_path or "injected"),
+            state, level, msg = "running", Level.OK, f"running at {self._proc_rate.rate(now):.1f} Hz"
+        values = [("state", state), ("model", self.model_name or "none"), ("model path", self.model_path or "injected"),
                   ("image topic", self._image_sub.topic_name), ("joint_states topic", self._joint_sub.topic_name),
                   ("image rate (Hz)", _num(self._image_rate.rate(now), 2)),
                   ("joint_states rate (Hz)", _num(self._joint_rate.rate(now), 2)),

@@ -1,6 +1,6 @@
 # The bundled demo (make demo): a 32 s pick-and-place cycle seen by the default camera, with one
 # fault of every kind and an occluded wrist. `make demo` renders it into data/bags/demo once
-# (python -m training.scenario config/scenarios/demo.yaml --out data/bags/demo).
+# (python -m offline.bags.scenario config/scenarios/demo.yaml --out data/bags/demo).
 name: demo
 description: pick-and-place cycle, an occluded wrist, then one encoder fault of each kind
 duration: 32.0

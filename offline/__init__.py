@@ -1,0 +1,1 @@
+"""Offline tools (not installed with the runtime): rendering, learning, evaluation, bags."""

@@ -1,0 +1,1 @@
+"""Scenario bags, the replay harness around the node, scoring, monitor tuning, the demo."""

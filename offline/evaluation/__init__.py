@@ -1,0 +1,1 @@
+"""The paper's evaluation, the confidence calibration, the model card."""

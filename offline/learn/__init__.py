@@ -1,0 +1,1 @@
+"""The perspective generator: network, training (both stages), ONNX export and graph rewrites, the pipeline."""

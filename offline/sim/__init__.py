@@ -1,0 +1,1 @@
+"""Synthetic data: the robot's meshes, MuJoCo rendering, domain randomization, poses, datasets, vertex reduction."""
