@@ -56,6 +56,19 @@ class Estimate:
 
 
 @dataclass(frozen=True)
+class Seeded:
+    """The image's verdict on an encoder reading: the same cloud fitted from the encoder's pose (the refinement on
+    the blind fit's kept points, :meth:`Estimator.seeded`).  ``discrepancy`` = wrap(q - encoder) (dof,) rad (the
+    monitor's sign), NaN where the encoder had no value; ``sigma`` (dof,) rad, the fit's calibrated standard
+    deviation at q."""
+
+    q: np.ndarray
+    discrepancy: np.ndarray
+    sigma: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclass(frozen=True)
 class FirstStage:
     """What :meth:`Estimator.first_stage` gives :meth:`Estimator.second_stage`."""
 
@@ -237,6 +250,24 @@ class Estimator:
                         timings={**first.timings, "fovea": t_fovea, "fit": t3 - t2 + first.average_s},
                         fovea_overlapped=overlapped,
                         iterations=int(res.iterations), mode=str(res.mode))
+
+    def seeded(self, est: Estimate, encoder) -> Seeded | None:
+        """Fit ``est``'s cloud again, started at the ``encoder`` pose (dof,) rad (NaN entries: the blind estimate there)
+        with the blind fit's kept points: the refinement descends into the basin the image supports near the encoder,
+        so a wrong encoder is left behind by as much as it is wrong (not self-fulfilling: see the fitting module).
+        None when the encoder has no value at all."""
+        enc = np.asarray(encoder, dtype=float).reshape(-1)
+        have = np.isfinite(enc)
+        if not have.any():
+            return None
+        start = np.where(have, enc, np.asarray(est.q, dtype=float))
+        P = np.asarray(est.points, dtype=float)
+        mask = np.isfinite(P).all(axis=1)
+        res = self.fitter.fit(P, mask=None if mask.all() else mask, q_ref=start, q_init=start,
+                              kept=np.asarray(est.kept, bool) & mask)
+        d = np.where(have, wrap_angle(np.asarray(res.q, dtype=float) - enc), np.nan)
+        return Seeded(np.asarray(res.q, dtype=float), d, np.asarray(res.sigma_q, dtype=float),
+                      np.asarray(res.confidence, dtype=float))
 
     def _continuous(self, q: np.ndarray) -> np.ndarray:
         """With tracking, of the pose and its wrist twin (``RobotModel.wrist_flip``, the same image) the one nearer

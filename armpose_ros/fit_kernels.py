@@ -423,6 +423,39 @@ def drop_loop(chain, q, P, valid, q_ref, obs, st, g, a, own_ua, own_ap, own_ra, 
 
 # --- refinement and confidence -------------------------------------------------------------------------------------
 @_jit
+def robust_costs(chain, Q, P, valid, g, a, A, scale, first, cheap):
+    """A robust cost at each pose of Q (n, dof) over the valid points carried by frame ``first`` or later
+    (``PoseFitter._search_wrist``): the refinement's, sum of log(1 + (A r)^2 / s^2) over the coordinates, or with
+    ``cheap`` a Geman-McClure screen, sum of d / (d + s^2) with d = |A r|^2 per point (no logarithm: 5x faster)."""
+    s2 = scale * scale
+    out = np.zeros(Q.shape[0])
+    for k in range(Q.shape[0]):
+        R, t = fk(chain, Q[k])
+        cost = 0.0
+        for i in range(a.shape[0]):
+            f = g[i] - 1
+            if not valid[i] or g[i] < first:
+                continue
+            d = 0.0
+            e0 = (R[f, 0, 0] * a[i, 0] + R[f, 0, 1] * a[i, 1] + R[f, 0, 2] * a[i, 2] + t[f, 0] - P[i, 0]) if f >= 0 \
+                else a[i, 0] - P[i, 0]
+            e1 = (R[f, 1, 0] * a[i, 0] + R[f, 1, 1] * a[i, 1] + R[f, 1, 2] * a[i, 2] + t[f, 1] - P[i, 1]) if f >= 0 \
+                else a[i, 1] - P[i, 1]
+            e2 = (R[f, 2, 0] * a[i, 0] + R[f, 2, 1] * a[i, 1] + R[f, 2, 2] * a[i, 2] + t[f, 2] - P[i, 2]) if f >= 0 \
+                else a[i, 2] - P[i, 2]
+            for c in range(3):
+                v = A[c, 0] * e0 + A[c, 1] * e1 + A[c, 2] * e2
+                if cheap:
+                    d += v * v
+                else:
+                    cost += math.log1p(v * v / s2)
+            if cheap:
+                cost += d / (d + s2)
+        out[k] = cost
+    return out
+
+
+@_jit
 def _lm_evaluate(chain, x, g, a, target, A, s2):
     R, t = fk(chain, x)
     Pm = pose(R, t, g, a)

@@ -65,6 +65,18 @@ Pipeline of :meth:`PoseFitter.fit` for one camera frame:
    Levenberg-Marquardt solves it (``refine_solver="lm"``); ``scipy.optimize.least_squares``
    (trust-region reflective, ``"scipy"``) is kept as its reference: the same cost, about 2 ms
    less a fit (on the evaluation's 6000 images the two give the same RMSE).
+   **Wrist search** (``wrist_search`` > 0, the default, beyond the paper): the drop loop and the
+   refinement descend into the basin of their start, and for the wrist that start (the estimator's
+   sweeps from 0) is often the wrong basin: the network's cloud holds the wrist, the fit loses it.  So
+   the refinement's robust cost over every usable point is evaluated on a grid of joints 4-6 (8 x 6 x 6
+   angles, joints 1-3 as fitted), the refinement runs from the ``wrist_search`` best cells, and when
+   the best of those beats the fit, the drop loop and refinement finish from it (kept only if its cost
+   is no higher).  On 150 fresh random renders with the shipped model: the wrist's twin-resolved
+   median error 16.4 / 10.6 / 25.6 -> 8.2 / 7.2 / 14.5 deg, joints 1-3 unchanged.
+   **Seeded fit** (``q_init``): the same drop loop and refinement started from a given pose (the
+   encoder's, for the fault monitor) instead of the estimator's; with ``kept`` given too, the
+   refinement alone on those points.  It descends from the encoder's pose into the basin the image
+   supports, so its distance to the encoder is the camera's verdict on that encoder, not an echo of it.
 5. **Confidence** per joint, in [0, 1]: from the kept points and their robust weights
    (Cauchy weights of their residuals), the residual scale and the conditioning of the fit:
    the Gauss-Newton covariance ``sigma^2 (J^T W J)^-1`` gives a standard deviation
@@ -100,6 +112,7 @@ from .kinematics import RobotModel
 from .viewpoints import from_viewpoints
 
 _CURV_FLOOR = 0.3  # the LM refinement's curvature floor, a fraction of the Cauchy weight (PoseFitter._refine_lm)
+SEARCH_NFEV = 8  # the wrist search's refinements find the basin; the fit's own refinement converges in it
 
 MODES = ("paper", "refine")
 DEFAULT_ANGLE_TOLERANCE = math.radians(2.0)
@@ -155,6 +168,8 @@ class PoseFitter:
       sigma_scale: factor on ``sigma_q`` (scalar or (dof,), > 0): the calibration of the model that
         predicts the clouds (1: independent point errors, as the covariance assumes).
       min_support: robust point count below which the confidence is scaled down.
+      wrist_search: grid cells of joints 4-6 tried as further starts of the drop loop and refinement
+        (0: the estimator's start only); see the module doc.
       allow_unobserved: return joints with too few points at q_ref with confidence 0, not raise.
       residual_metric: (3, 3) matrix A; the refinement minimizes |A (posed - predicted)| instead of the
         Euclidean distance.  :func:`camera_depth_metric` down-weights the camera's depth axis, along
@@ -170,7 +185,7 @@ class PoseFitter:
                  min_points: int = 3, refine_scale: float = 0.02, refine_max_nfev: int = 20, refine_tol: float = 1e-6,
                  sigma_floor: float = 0.001, angle_tolerance: float = DEFAULT_ANGLE_TOLERANCE, min_support: float = 5.0,
                  allow_unobserved: bool = False, downstream: bool = True, residual_metric=None, sigma_scale=1.0,
-                 refine_solver: str = "lm"):
+                 refine_solver: str = "lm", wrist_search: int = 4):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if not 0.0 < drop_ratio <= 1.0:
@@ -208,6 +223,9 @@ class PoseFitter:
         self.min_support = float(min_support)
         self.allow_unobserved = bool(allow_unobserved)
         self.downstream = bool(downstream)
+        if int(wrist_search) < 0:
+            raise ValueError(f"wrist_search must be >= 0, got {wrist_search}")
+        self.wrist_search = int(wrist_search) if model.dof == 6 else 0  # a spherical wrist: the last three joints
 
         P0 = np.asarray(P_initial, dtype=float)
         lab = np.asarray(labels)
@@ -258,6 +276,7 @@ class PoseFitter:
             raise ValueError(f"the keypoints leave joint(s) {short} with fewer than {self.min_points} points "
                              f"on the links they move")
         self.T_V = None if T_V is None else self._check_T_V(T_V)
+        self._wrist_grid = self._make_wrist_grid() if self.wrist_search else np.zeros((0, 3))
 
     # --- chain ------------------------------------------------------------------------
     def _build_chain(self):
@@ -307,6 +326,42 @@ class PoseFitter:
         """Analytic Jacobian of the posed keypoints (m, 3, dof), in the caller's order."""
         F = self.fk(q)
         return self._jac_s(F, self._pose_s(F))[self._inv]
+
+    # --- the wrist's basins --------------------------------------------------------------
+    def _make_wrist_grid(self) -> np.ndarray:
+        """(288, 3) starts of joints 4-6: 8 x 6 x 6 angles spread over their ranges (within the limits)."""
+        lo, hi = self._lower[3:], self._upper[3:]
+        axes = []
+        for n, a, b in zip((8, 6, 6), lo, hi, strict=True):
+            a, b = max(a, -np.pi), min(b, np.pi)
+            axes.append(a + (b - a) * (np.arange(n) + 0.5) / n)
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+    def _robust_costs(self, Q, Ps, ms, first: int = 0, cheap: bool = False) -> np.ndarray:
+        """The refinement's robust cost (Cauchy, per coordinate, through the metric) over the usable points carried by
+        frame ``first`` or later, at each pose of Q (n, dof); ``cheap``: a Geman-McClure screen instead."""
+        A = np.eye(3) if self.metric is None else self.metric
+        return _k.robust_costs(self._chain, np.ascontiguousarray(np.atleast_2d(Q), dtype=float), Ps, ms, self._g,
+                               self._a, A, self.refine_scale, first, cheap)
+
+    def _search_wrist(self, q, Ps, ms, obs):
+        """The wrist's basin of lowest robust cost: the refinement (``SEARCH_NFEV`` evaluations) run on every usable
+        point from the ``wrist_search`` grid cells of joints 4-6 (joints 1-3 at q) that screen best on the wrist's
+        points; the winner, when it beats q, returned for the drop loop and refinement to finish; None when q's basin
+        stays."""
+        if not (self.wrist_search and obs[3:].all()):
+            return None
+        Q = np.repeat(np.asarray(q, dtype=float)[None], len(self._wrist_grid), axis=0)
+        Q[:, 3:] = self._wrist_grid
+        screen = self._robust_costs(Q, Ps, ms, first=4, cheap=True)  # frames 4-6: the links of joints 4-6
+        starts = Q[np.argsort(screen, kind="stable")[:self.wrist_search]]
+        best, best_cost = None, float(self._robust_costs(q, Ps, ms)[0])
+        for s in starts:
+            x, _ = self._refine(s, Ps, ms, obs, max_nfev=SEARCH_NFEV)
+            c = float(self._robust_costs(x, Ps, ms)[0])
+            if c < best_cost:
+                best, best_cost = x, c
+        return best
 
     # --- angles -----------------------------------------------------------------------
     def resolve(self, theta: float, j: int, ref: float = 0.0) -> float:
@@ -420,7 +475,7 @@ class PoseFitter:
                                        self.min_keep, self.downstream, self.reestimate_sweeps)
         return q, kept, local, int(it)
 
-    def _refine(self, q, P, kept, obs):
+    def _refine(self, q, P, kept, obs, max_nfev: int | None = None):
         """All angles at once: robust (Cauchy) least squares over the kept points, within the limits.
 
         Returns (q, evaluations).  ``refine_solver='lm'`` (default) is :meth:`_refine_lm`; ``'scipy'``
@@ -432,8 +487,9 @@ class PoseFitter:
         idx = np.flatnonzero(kept)
         lo, hi = self._lower.copy(), self._upper.copy()
         x0 = np.clip(q, lo, hi)
+        nfev = self.refine_max_nfev if max_nfev is None else int(max_nfev)
         if self.refine_solver == "lm":
-            return self._refine_lm(x0, P[idx], idx, obs)
+            return self._refine_lm(x0, P[idx], idx, obs, nfev)
         target = P[idx].ravel()
         cache = {}
 
@@ -460,11 +516,11 @@ class PoseFitter:
         if not obs.all():  # unobserved joints stay where they are
             lo[~obs], hi[~obs] = x0[~obs] - 1e-9, x0[~obs] + 1e-9
         sol = least_squares(fun, x0, jac=jac, bounds=(lo, hi), method="trf", loss="cauchy",
-                            f_scale=self.refine_scale, max_nfev=self.refine_max_nfev,
+                            f_scale=self.refine_scale, max_nfev=nfev,
                             xtol=self.refine_tol, ftol=self.refine_tol, gtol=self.refine_tol)
         return sol.x, sol.nfev
 
-    def _refine_lm(self, x, target, idx, free):
+    def _refine_lm(self, x, target, idx, free, max_nfev: int):
         """Levenberg-Marquardt on the Cauchy cost ``0.5 s^2 sum log(1 + r^2 / s^2)`` per coordinate.
 
         Each iteration solves ``(J^T C J + lam diag) dx = -J^T W r`` with the Cauchy weights
@@ -477,7 +533,7 @@ class PoseFitter:
         A = np.eye(3) if self.metric is None else self.metric
         x, nfev = _k.refine_lm(self._chain, np.asarray(x, dtype=float), self._g[idx], self._a[idx], self._down_s[idx],
                                np.ascontiguousarray(target), A, free, self.refine_scale, self.refine_tol,
-                               self.refine_max_nfev, _CURV_FLOOR)
+                               max_nfev, _CURV_FLOOR)
         return x, int(nfev)
 
     def _confidence_s(self, q, P, kept, obs):
@@ -493,11 +549,13 @@ class PoseFitter:
         Ps = np.where(ks[:, None], P[self._perm], 0.0)
         return self._confidence_s(np.asarray(q, dtype=float), Ps, ks, self._counts(ks) >= self.min_points)
 
-    def fit(self, P, mask=None, q_ref=None, mode: str | None = None) -> FitResult:
+    def fit(self, P, mask=None, q_ref=None, mode: str | None = None, q_init=None, kept=None) -> FitResult:
         """Joint angles from ``P``: (n, m, 3) per-viewpoint clouds (needs ``T_V``) or (m, 3) P_predict.
 
         ``mask`` (m,) bool marks the usable points (default all); ``q_ref`` (dof,) picks the
         representative of periodic joints (default 0); ``mode`` overrides the fitter's mode.
+        ``q_init`` (dof,): a seeded fit, the drop loop and refinement started there (no estimator, no wrist
+        search); with ``kept`` (m,) too, the refinement (paper mode: the final sweeps) alone on those points.
         """
         mode = self.mode if mode is None else mode
         if mode not in MODES:
@@ -516,22 +574,44 @@ class PoseFitter:
         obs = self._require(ms)
         Ps = np.where(ms[:, None], P[self._perm], 0.0)
 
-        q = self._estimate(Ps, ms, q_ref, obs, self.sweeps)
+        if q_init is not None:
+            q0 = np.clip(self._check_ref(q_init), self._lower, self._upper)
+            if kept is not None:
+                ks = self._check_mask(kept)[self._perm] & ms
+                q, ks, _local, it, nfev = self._finish(q0, Ps, ks, q_ref, obs, mode, np.zeros(self.m, bool), 0)
+            else:
+                q, ks, _local, it, nfev = self._descend(q0, Ps, ms, q_ref, obs, mode)
+        else:
+            q, ks, _local, it, nfev = self._descend(self._estimate(Ps, ms, q_ref, obs, self.sweeps), Ps, ms,
+                                                    q_ref, obs, mode)
+            start = self._search_wrist(q, Ps, ms, obs)
+            if start is not None:  # another basin of the wrist explains the cloud better: finish the fit there
+                cand = self._descend(start, Ps, ms, q_ref, obs, mode)
+                if self._robust_costs(cand[0], Ps, ms)[0] <= self._robust_costs(q, Ps, ms)[0]:
+                    q, ks, _local, it, nfev = cand
+        q = self._resolve_all(q, q_ref)
+        if not obs.all():
+            q = np.where(obs, q, q_ref)
+        conf, sigma_q = self._confidence_s(q, Ps, ks, obs)
+        r = self._res_s(q, Ps)
+        r[~ms] = np.nan
+        return FitResult(q=q, confidence=conf, sigma_q=sigma_q, kept=ks[self._inv], residual=r[self._inv],
+                         observed=obs, iterations=it, nfev=nfev, mode=mode)
+
+    def _descend(self, q, Ps, ms, q_ref, obs, mode):
+        """The drop loop and the refinement from q (sorted order): (q, kept, local, iterations, nfev)."""
         q, kept, local, it = self._drop_loop(q, Ps, ms, q_ref, obs)
+        return self._finish(q, Ps, kept, q_ref, obs, mode, local, it)
+
+    def _finish(self, q, Ps, kept, q_ref, obs, mode, local, it):
+        q = np.array(q, dtype=float)
         nfev = 0
         if mode == "refine":
             q, nfev = self._refine(q, Ps, kept, obs)
         elif self.final_sweeps and self.downstream:
             _k.sweeps(self._chain, q, Ps, kept, q_ref, obs, self.final_sweeps, local, bool(local.any()), np.empty(0), 2,
                       self._st, self._g, self._a, self.max_error)
-        q = self._resolve_all(q, q_ref)
-        if not obs.all():
-            q = np.where(obs, q, q_ref)
-        conf, sigma_q = self._confidence_s(q, Ps, kept, obs)
-        r = self._res_s(q, Ps)
-        r[~ms] = np.nan
-        return FitResult(q=q, confidence=conf, sigma_q=sigma_q, kept=kept[self._inv], residual=r[self._inv],
-                         observed=obs, iterations=it, nfev=nfev, mode=mode)
+        return q, kept, local, it, nfev
 
 
 def warm_up(metadata_path=None) -> float:

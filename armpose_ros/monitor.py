@@ -48,6 +48,18 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   it; the reported estimate is that twin.  A fault that put the encoder exactly on
   a twin would go unseen (it moves three joints by tens of degrees at once).
 
+* **evidence** (``evidence_*``, off unless set): the blind estimate's error depends on the pose and lasts as
+  long as the pose does, so no single frame, and no threshold a healthy arm stays under, can tell a few
+  degrees of lasting offset (a lost mastering present since start-up, a slow drift) from the network's
+  error.  What can: the *encoder-seeded* fit (``update``'s ``seeded``: the same cloud fitted from the
+  encoder's pose, :meth:`armpose_ros.estimator.Estimator.seeded`), whose signed discrepancy is the
+  offset plus the network's pose-dependent error, and the median of it over a window in which the arm
+  passes through several poses.  Two windows: ``evidence_short_s`` for large faults, found in seconds,
+  and ``evidence_long_s`` for small lasting ones; each with per-joint WARN thresholds (ERROR at
+  ``evidence_error_factor`` times them), checked once the window is ``evidence_min_fill`` full, cleared
+  below ``clear_fraction`` of them.  The thresholds come from healthy replays
+  (``benchmarks/offset_recovery.py``): the largest window median a healthy arm showed, with a margin.
+
 Times are the image stamps (seconds), so replays at any speed behave the same.
 Levels use diagnostic_msgs' numbering (OK 0, WARN 1, ERROR 2, STALE 3).
 """
@@ -92,6 +104,7 @@ class RaisedBy(StrEnum):
     CAMERA = "camera"  # the absolute thresholds: the discrepancy itself
     STEP = "step"  # the step check: the encoder jumped and the camera did not follow
     ENCODER_JUMP = "encoder_jump"  # the encoder's implausible jump alone; the camera does not confirm it (yet)
+    EVIDENCE = "evidence"  # the seeded fit's discrepancy over a window of frames (the evidence check)
 
 
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
@@ -127,6 +140,13 @@ class MonitorConfig:
     # an encoder jump of the step WARN threshold on the full-rate stream (``update``'s ``encoder_jump``) raises WARN
     # at once, whatever the camera says: between two samples 10 ms apart no arm moves like that
     step_jump_warn: bool = _D["step_jump_warn"]
+    # evidence check (None: off): windows (s) of the seeded discrepancy's median and their per-joint WARN thresholds
+    evidence_short_s: float = _D["evidence_short_s"]
+    evidence_long_s: float = _D["evidence_long_s"]
+    evidence_short_warn_deg: tuple[float, ...] | None = None
+    evidence_long_warn_deg: tuple[float, ...] | None = None
+    evidence_error_factor: float = _D["evidence_error_factor"]
+    evidence_min_fill: float = _D["evidence_min_fill"]  # a window is judged once it is this full (of its length)
 
     @classmethod
     def from_params(cls, p: dict, confidence_tolerance_deg: float | None = None) -> MonitorConfig:
@@ -145,7 +165,12 @@ class MonitorConfig:
                    step_window_s=float(p["step_window_s"]), step_baseline_s=float(p["step_baseline_s"]),
                    step_persistence_s=float(p["step_persistence_s"]), step_hold_s=float(p["step_hold_s"]),
                    step_encoder_fraction=float(p["step_encoder_fraction"]), step_jump_warn=bool(p["step_jump_warn"]),
-                   step_min_confidence=float(p["step_min_confidence"]), **extra)
+                   step_min_confidence=float(p["step_min_confidence"]),
+                   evidence_short_s=float(p["evidence_short_s"]), evidence_long_s=float(p["evidence_long_s"]),
+                   evidence_short_warn_deg=tuple(float(x) for x in p["evidence_short_warn_deg"]),
+                   evidence_long_warn_deg=tuple(float(x) for x in p["evidence_long_warn_deg"]),
+                   evidence_error_factor=float(p["evidence_error_factor"]),
+                   evidence_min_fill=float(p["evidence_min_fill"]), **extra)
 
     def __post_init__(self):
         n = len(self.joint_names)
@@ -171,6 +196,17 @@ class MonitorConfig:
                 raise ValueError("step_window_s, step_baseline_s and step_hold_s must be positive, "
                                  "step_persistence_s >= 0, step_min_frames >= 1, step_min_confidence in [0, 1), "
                                  "step_encoder_fraction in (0, 1]")
+        if (self.evidence_short_warn_deg is None) != (self.evidence_long_warn_deg is None):
+            raise ValueError("evidence_short_warn_deg and evidence_long_warn_deg go together (both or neither)")
+        if self.evidence_short_warn_deg is not None:
+            for key in ("evidence_short_warn_deg", "evidence_long_warn_deg"):
+                v = getattr(self, key)
+                if len(v) != n or not all(np.isfinite(x) and x > 0 for x in v):
+                    raise ValueError(f"{key} needs {n} positive values, got {list(v)}")
+            if not (0 < self.evidence_short_s <= self.evidence_long_s and self.evidence_error_factor >= 1.0
+                    and 0.0 < self.evidence_min_fill <= 1.0):
+                raise ValueError("evidence windows must satisfy 0 < evidence_short_s <= evidence_long_s, "
+                                 "evidence_error_factor >= 1, evidence_min_fill in (0, 1]")
         if not 0.0 < self.clear_fraction <= 1.0:
             raise ValueError(f"clear_fraction must be in (0, 1], got {self.clear_fraction}")
         if self.persistence_s < 0 or self.clear_time_s < 0 or self.stale_after_s <= 0:
@@ -209,6 +245,10 @@ class JointReport:
     check: Check = Check.STALE  # what was compared (see Check)
     raised_by: RaisedBy = RaisedBy.NONE  # what raised a WARN or ERROR
     held: bool = False  # a level raised before, held while the joint cannot be checked
+    seeded: float = np.nan  # the encoder-seeded fit's signed discrepancy this frame (rad; NaN: none)
+    evidence: float = np.nan  # the signed median of the seeded discrepancy over the window that decides (rad)
+    evidence_window: float = np.nan  # that window (s)
+    evidence_level: Level = Level.OK  # the evidence check's own level (part of ``level``)
     step: float = np.nan  # the step check's change of the discrepancy (NaN: not enough frames or off)
     step_level: Level = Level.OK  # the step check's own level (part of ``level``)
     step_event: tuple | None = None  # the last step alarm: (stamp, level, encoder jump rad, discrepancy change rad)
@@ -268,6 +308,7 @@ class _Step:
     value: float = np.nan  # the last change (rad)
     last_jump: float = 0.0  # the last frame's encoder jump (rad)
     alone: bool = False  # raised by the encoder's jump alone (step_jump_warn), the camera not (yet) confirming it
+    prior: float = 0.0  # the encoder jump of the last alarm, kept after it cleared until the encoder jumps back
 
     def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig, jump: float | None = None) -> None:
         """An encoder value at a frame and the encoder's jump since the last frame: ``jump`` when the caller
@@ -294,6 +335,11 @@ class _Step:
         if self.level != Level.OK and self.last_jump * self.enc_jump < 0 and \
                 abs(self.last_jump) >= cfg.clear_fraction * abs(self.enc_jump):
             self.restart()  # the encoder jumped back
+            self.prior = 0.0
+            return
+        if self.level == Level.OK and self.returns(self.last_jump, cfg):
+            self.prior = 0.0  # the encoder jumped back after its alarm cleared: a return to the truth, no new fault
+            self.jumps.clear()
             return
         if self.alone and t - self.raised_t >= cfg.step_hold_s:
             self.restart()
@@ -303,6 +349,11 @@ class _Step:
             self.level, self.ref, self.raised_t, self.enc_jump = Level.WARN, \
                 float(np.median(pre)) if pre else np.nan, t, self.last_jump
             self.event, self.alone, self.below_since = (t, Level.WARN, self.last_jump, np.nan), True, None
+            self.prior = self.last_jump
+
+    def returns(self, jump: float, cfg: MonitorConfig) -> bool:
+        """``jump`` undoes the last alarm's encoder jump (the other way, at least ``clear_fraction`` of it)."""
+        return self.prior != 0.0 and jump * self.prior < 0 and abs(jump) >= cfg.clear_fraction * abs(self.prior)
 
     def _encoder_jump(self, since: float, thr: float, cfg: MonitorConfig) -> tuple[float, float]:
         """(stamp, size) of the largest encoder jump of at least ``step_encoder_fraction`` x ``thr`` since
@@ -313,7 +364,7 @@ class _Step:
                 best = (tj, jmp)
         return best
 
-    def step(self, t: float, r: float, warn: float, error: float, cfg: MonitorConfig) -> Level:
+    def step(self, t: float, r: float, warn: float, error: float, cfg: MonitorConfig, alarmed: bool = False) -> Level:
         h = self.hist
         if h and t - h[-1][0] > cfg.step_baseline_s:
             self.hist.clear()  # a long gap: the baseline is gone
@@ -341,15 +392,24 @@ class _Step:
                 if t - since < cfg.step_persistence_s:
                     continue
                 tj, jmp = self._encoder_jump(since - cfg.step_window_s, thr, cfg)
-                # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading
-                if jmp * float(wrap_angle(m - b0)) < 0:
+                # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading; unless
+                # the joint was alarmed already and the jump brought the encoder most of its size back to what the
+                # camera sees: its return to the truth (the end of a stuck or drifting reading), not a new fault (on a
+                # joint at OK the same test would hide an offset of the camera's own error's sign)
+                back = alarmed and abs(b0) - abs(m) >= cfg.clear_fraction * abs(jmp)
+                if jmp * float(wrap_angle(m - b0)) < 0 and not back:
                     pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
                     pre = float(np.median(pre)) if pre.size else b0
                     size = max(self.value, abs(float(wrap_angle(m - pre))))  # also across the encoder's jump
                     if size >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
                         lvl = Level.ERROR  # the jump is an ERROR's already (its run above started later)
+                    if self.returns(jmp, cfg):  # the encoder came back: the camera agrees with it again
+                        self.prior = 0.0
+                        self.above.clear()
+                        break
                     self.level, self.ref, self.raised_t, self.enc_jump = lvl, pre, t, jmp
                     self.event, self.alone, self.below_since = (t, lvl, jmp, size), False, None
+                    self.prior = jmp
                     self.above.clear()
                     break
             if not self.alone:
@@ -364,7 +424,8 @@ class _Step:
         else:
             self.below_since = None
             if t - self.raised_t >= cfg.step_hold_s:
-                self.restart()  # held long enough: the present discrepancy is the new reference
+                self.restart()  # held long enough: the present discrepancy is the new reference (a lasting offset is
+                # the evidence check's from there)
         return self.level
 
     def restart(self) -> None:
@@ -375,10 +436,46 @@ class _Step:
 
 
 @dataclass
+class _Evidence:
+    """One joint's seeded discrepancies over the long window, and the evidence check's level (see the module doc)."""
+
+    t: deque = field(default_factory=deque)
+    d: deque = field(default_factory=deque)
+    level: Level = Level.OK
+    value: float = np.nan  # signed median of the window that decides (rad)
+    window: float = np.nan  # its length (s)
+
+    def add(self, t: float, d: float, start: float, warn: tuple[float, float], cfg: MonitorConfig) -> Level:
+        """One frame's seeded discrepancy ``d`` (rad, NaN: none); ``warn``: (short, long) thresholds (rad)."""
+        if np.isfinite(d):
+            self.t.append(t)
+            self.d.append(d)
+        while self.t and self.t[0] < t - cfg.evidence_long_s:
+            self.t.popleft()
+            self.d.popleft()
+        worst, self.value, self.window = Level.OK, np.nan, np.nan
+        clear = True
+        ts, ds = np.fromiter(self.t, float, len(self.t)), np.fromiter(self.d, float, len(self.d))
+        for h, thr in zip((cfg.evidence_short_s, cfg.evidence_long_s), warn, strict=True):
+            if thr >= np.radians(STEP_OFF) or not len(ts) or t - max(ts[0], start) < cfg.evidence_min_fill * h:
+                continue  # off, or not enough of the window yet
+            m = float(np.median(ds[ts >= t - h]))
+            lvl = Level.ERROR if abs(m) >= cfg.evidence_error_factor * thr else Level.WARN if abs(m) >= thr \
+                else Level.OK
+            clear &= abs(m) < cfg.clear_fraction * thr
+            if lvl > worst or (np.isnan(self.value) and lvl == worst):
+                worst, self.value, self.window = lvl, m, h
+        if worst > self.level or clear:
+            self.level = worst  # raised at once (the window is the persistence), cleared below clear_fraction
+        return self.level
+
+
+@dataclass
 class _Joint:
     warn: _Latch = field(default_factory=_Latch)
     error: _Latch = field(default_factory=_Latch)
     step: _Step = field(default_factory=_Step)
+    evidence: _Evidence = field(default_factory=_Evidence)
     last_checked: float | None = None
     report: JointReport | None = None
 
@@ -387,7 +484,7 @@ class _Joint:
         return Level.ERROR if self.error.active else Level.WARN if self.warn.active else Level.OK
 
     def judge_step(self, t: float, r: float, e: float, confidence: float, has_encoder: bool, step_warn: float,
-                   step_error: float, cfg: MonitorConfig, jump: float | None = None) -> Level:
+                   step_error: float, cfg: MonitorConfig, jump: float | None = None, alarmed: bool = False) -> Level:
         """The step check of one frame (signed discrepancy ``r``, NaN without an estimate; encoder ``e``; the
         encoder's jump since the last frame if measured, see ``_Step.encoder``); its level."""
         if cfg.step_warn_deg is None or not has_encoder or step_warn >= np.radians(STEP_OFF):
@@ -395,7 +492,7 @@ class _Joint:
         self.step.encoder(t, e, step_warn, cfg, jump)
         if not (np.isfinite(r) and confidence >= cfg.step_min_confidence):
             return self.step.level
-        return self.step.step(t, r, step_warn, step_error, cfg)
+        return self.step.step(t, r, step_warn, step_error, cfg, alarmed)
 
     def judge(self, t: float, d: float, check_warn: bool, check_error: bool, has_encoder: bool, start: float,
               warn: float, error: float, cfg: MonitorConfig) -> tuple[Level, str]:
@@ -427,6 +524,8 @@ class FaultMonitor:
         off = (STEP_OFF,) * len(config.joint_names)
         self.step_warn = np.radians(np.asarray(config.step_warn_deg or off, dtype=float))
         self.step_error = np.radians(np.asarray(config.step_error_deg or off, dtype=float))
+        self.evidence_warn = np.radians(np.stack([np.asarray(config.evidence_short_warn_deg or off, dtype=float),
+                                                  np.asarray(config.evidence_long_warn_deg or off, dtype=float)], 1))
         self.reset()
 
     def reset(self) -> None:
@@ -440,13 +539,14 @@ class FaultMonitor:
     def joint_names(self) -> tuple[str, ...]:
         return self.config.joint_names
 
-    def update(self, t: float, estimate, confidence, encoder=None, encoder_jump=None) -> list[JointReport]:
+    def update(self, t: float, estimate, confidence, encoder=None, encoder_jump=None, seeded=None) -> list[JointReport]:
         """One frame at stamp ``t`` (s): estimate (dof,) rad, confidence (dof,) in [0, 1], encoder (dof,) or None.
 
         Encoder entries that are NaN (no value at this stamp) are not compared.  ``encoder_jump`` (dof,) rad: the
         encoder's largest jump since the previous frame on its full-rate stream (``EncoderBuffer.jumps``); None:
-        the step check measures it on the frames' encoder values.  A stamp before the previous one resets the
-        monitor first.
+        the step check measures it on the frames' encoder values.  ``seeded`` (dof,) rad: the encoder-seeded fit's
+        signed discrepancy (NaN or None: none), the evidence check's input.  A stamp before the previous one resets
+        the monitor first.
         """
         cfg = self.config
         n = len(cfg.joint_names)
@@ -460,8 +560,13 @@ class FaultMonitor:
         conf = np.asarray(confidence, dtype=float).reshape(n)
         enc = np.full(n, np.nan) if encoder is None else np.asarray(encoder, dtype=float).reshape(n)
         jumps = [None] * n if encoder_jump is None else np.asarray(encoder_jump, dtype=float).reshape(n)
+        sd = np.full(n, np.nan) if seeded is None else np.asarray(seeded, dtype=float).reshape(n)
+        sd = np.where(np.isfinite(enc), sd, np.nan)
         est, d = nearest_twin(est, enc, self.equivalent)
         signed = wrap_angle(est - enc)
+        # the step check reads the seeded fit's discrepancy where there is one: it stays in the encoder's basin, so it
+        # does not switch between the image twins as the blind estimate can
+        signed = np.where(np.isfinite(sd), sd, signed)
         warn_ok = cfg.checkable(conf, cfg.warn_deg)
         error_ok = cfg.checkable(conf, cfg.error_deg)
         out = []
@@ -472,9 +577,12 @@ class FaultMonitor:
             check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
             lvl, why = st.judge(t, d[j], check_warn, check_error, bool(np.isfinite(enc[j])), self._start,
                                 self.warn[j], self.error[j], cfg)
+            alarmed = lvl in (Level.WARN, Level.ERROR) or st.evidence.level in (Level.WARN, Level.ERROR)
             step_lvl = st.judge_step(t, signed[j], enc[j], conf[j], bool(np.isfinite(enc[j])), self.step_warn[j],
-                                     self.step_error[j], cfg, jumps[j])
-            common.update(step=st.step.value, step_level=step_lvl, step_event=st.step.event)
+                                     self.step_error[j], cfg, jumps[j], alarmed)
+            ev_lvl = st.evidence.add(t, sd[j], self._start, tuple(self.evidence_warn[j]), cfg)
+            common.update(step=st.step.value, step_level=step_lvl, step_event=st.step.event, seeded=sd[j],
+                          evidence=st.evidence.value, evidence_window=st.evidence.window, evidence_level=ev_lvl)
             if why == "unchecked":
                 msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, check=Check.LOW_CONFIDENCE,
@@ -496,6 +604,9 @@ class FaultMonitor:
             if combined(rep.level, step_lvl) != rep.level:  # the step check decides the level
                 rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + rep.message,
                               raised_by=RaisedBy.ENCODER_JUMP if st.step.alone else RaisedBy.STEP)
+            if combined(rep.level, ev_lvl) != rep.level:  # the evidence over time decides the level
+                rep = replace(rep, level=ev_lvl, message=_evidence_message(ev_lvl, st.evidence) + "; " + rep.message,
+                              raised_by=RaisedBy.EVIDENCE)
             st.report = rep
             out.append(rep)
         self._checks.append((t, checked_warn, checked_error))
@@ -567,6 +678,12 @@ def _step_message(level: Level, step: _Step) -> str:
     return (f"encoder jumped {np.degrees(step.enc_jump):+.1f} deg and the camera did not follow: the discrepancy "
             f"changed {np.degrees(step.event[3]):.1f} deg (step check, {what}; "
             f"{np.degrees(step.value):.1f} deg from before the jump now)")
+
+
+def _evidence_message(level: Level, ev: _Evidence) -> str:
+    what = "possible encoder fault" if level == Level.ERROR else "WARN"
+    return (f"the camera sees this joint {np.degrees(-ev.value):+.1f} deg from the encoder over the last "
+            f"{ev.window:g} s (evidence check, {what})")
 
 
 def _message(level: Level) -> str:

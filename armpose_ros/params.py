@@ -61,7 +61,8 @@ PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
     "step_window_s": (0.5, "step check: the median discrepancy of this recent window (s) ..."),
     "step_baseline_s": (2.0, "... is compared with its median over this long (s) before it"),
     "step_persistence_s": (0.3, "step check: the change must exceed its threshold this long (s)"),
-    "step_hold_s": (1.5, "step check: an alarm whose encoder does not jump back clears after this long (s); the "
+    "step_hold_s": (5.0, "step check: an alarm whose encoder does not jump back clears after this long (s; about "
+                         "half the evidence check's short window, which holds a lasting offset from there); the "
                          "event stays in the joint status's 'last step alarm'"),
     "step_encoder_fraction": (0.5, "step check: the encoder itself must jump by this fraction of the threshold "
                                    "between two joint_states samples (beyond its constant-velocity prediction); a "
@@ -70,6 +71,17 @@ PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
                              "samples (10 ms at 100 Hz; beyond its constant-velocity prediction) raises WARN at once, "
                              "whatever the camera says (no arm moves like that); the camera may make it an ERROR"),
     "step_min_confidence": (0.0, "step check: frames whose joint confidence is below this are left out"),
+    "evidence_short_s": (10.0, "evidence check: the short window (s) over which the median of the encoder-seeded "
+                               "fit's discrepancy is compared with evidence_short_warn_deg (large faults, in "
+                               "seconds)"),
+    "evidence_long_s": (60.0, "evidence check: the long window (s), compared with evidence_long_warn_deg (small "
+                              "lasting offsets and drifts, while the arm passes through several poses)"),
+    "evidence_short_warn_deg": ([180.0] * 6, "evidence check, per joint: WARN when the short window's median "
+                                             "seeded discrepancy reaches this (deg; 180: off)"),
+    "evidence_long_warn_deg": ([180.0] * 6, "evidence check, per joint: WARN when the long window's median seeded "
+                                            "discrepancy reaches this (deg; 180: off)"),
+    "evidence_error_factor": (2.0, "evidence check: ERROR at this multiple of a window's WARN threshold"),
+    "evidence_min_fill": (0.8, "evidence check: a window is judged once this fraction of it has passed"),
     "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),
     "clear_fraction": (0.7, "hysteresis: a level clears when the discrepancy is below this fraction of its "
                             "threshold ..."),

@@ -48,12 +48,21 @@ armpose_estimator:
     step_window_s: 0.5
     step_baseline_s: 2.0
     step_persistence_s: 0.3
-    step_hold_s: 1.5
+    step_hold_s: 5.0
     step_encoder_fraction: 0.5
     # The encoder's jumps are measured on its full-rate stream; a jump of the step WARN threshold between
     # two samples (no arm moves like that) raises WARN at once, whatever the camera says.
     step_jump_warn: true
     step_min_confidence: 0.0
+
+    # Evidence check: the median, over a window, of the discrepancy of a fit seeded at the encoder's pose;
+    # for the faults an encoder cannot see in itself (an offset present since start-up, a slow drift).
+    evidence_short_s: 10.0
+    evidence_long_s: 60.0
+    evidence_short_warn_deg: [180.0, 180.0, 180.0, 180.0, 180.0, 180.0]
+    evidence_long_warn_deg: [180.0, 180.0, 180.0, 180.0, 180.0, 180.0]
+    evidence_error_factor: 2.0
+    evidence_min_fill: 0.8
 
     # Diagnostics.
     diagnostics_period_s: 1.0           # and at once on every level change

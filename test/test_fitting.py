@@ -372,3 +372,38 @@ def test_warm_up_compiles_the_kernels_and_the_shipped_home_cloud_fits_at_home():
         res = f.fit(md.keypoints.P_initial, mode=mode)
         np.testing.assert_allclose(res.q, 0.0, atol=1e-9)
         assert res.kept.all() and np.nanmax(res.residual) < 1e-9
+
+
+def test_the_wrist_search_finds_the_wrists_basin_from_a_wrong_start(kp, rng):
+    """From a pose whose wrist is 120 deg off, the search over the grid of joints 4-6 lands in the true wrist's basin
+    (or its twin, the same flange) on a noise-free cloud, and the fit finishes there: exact."""
+    _tool, m, P0, lab = kp
+    f = PoseFitter(m, P0, lab, wrist_search=4)
+    for q in poses(m, 5, rng):
+        P = f.pose_points(q)
+        ms = np.ones(len(P), bool)[f._perm]
+        Ps = P[f._perm]
+        wrong = q.copy()
+        wrong[3:] = wrap(q[3:] + np.radians([120.0, 0.0, -120.0]))
+        found = f._search_wrist(wrong, Ps, ms, f._require(ms))
+        assert found is not None
+        cands = [q] + ([m.wrist_flip(q)] if m.has_wrist_flip and m.wrist_flip(q) is not None else [])
+        # the search's short refinements find the basin (within 15 deg); the fit's own refinement converges in it
+        assert min(np.abs(wrap(found[3:] - c[3:])).max() for c in cands) < np.radians(15.0)
+        q_fit = f._descend(found, Ps, ms, np.zeros(6), f._require(ms), "refine")[0]
+        assert min(np.abs(wrap(q_fit[3:] - c[3:])).max() for c in cands) < np.radians(0.1)
+
+
+def test_the_wrist_search_never_raises_the_fits_robust_cost(kp):
+    """On corrupted clouds the search keeps another basin only where it explains the cloud better."""
+    _tool, m, P0, lab = kp
+    on, off = PoseFitter(m, P0, lab, wrist_search=4), PoseFitter(m, P0, lab, wrist_search=0)
+    r = np.random.default_rng(11)
+    for q in poses(m, 20, r):
+        P = corrupt(on.pose_points(q), r, noise=0.01, outlier_fraction=0.3)[0]
+        a, b = on.fit(P), off.fit(P)
+        ms = np.ones(len(P), bool)[on._perm]
+        Ps = P[on._perm]
+        assert on._robust_costs(a.q, Ps, ms)[0] <= on._robust_costs(b.q, Ps, ms)[0] + 1e-9
+    with pytest.raises(ValueError, match="wrist_search"):
+        PoseFitter(m, P0, lab, wrist_search=-1)

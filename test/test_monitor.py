@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from armpose_ros.monitor import LOW_CONFIDENCE, FaultMonitor, Level, MonitorConfig, RateMeter, Window
+from armpose_ros.monitor import LOW_CONFIDENCE, FaultMonitor, Level, MonitorConfig, RaisedBy, RateMeter, Window
 
 J = tuple(f"joint_a{i}" for i in range(1, 7))
 WARN = (3.0, 3.0, 4.0, 6.0, 6.0, 12.0)
@@ -479,13 +479,15 @@ def test_a_large_jump_is_a_step_error_and_the_report_says_why():
     assert 8.0 < np.degrees(rep.step) < 16.0
 
 
-def test_a_step_alarm_that_does_not_come_back_clears_after_the_hold_time():
+def test_a_step_alarm_that_does_not_come_back_clears_after_the_hold_time_and_its_return_raises_nothing():
+    """A lasting offset's step alarm clears after step_hold_s (a lasting offset is the evidence check's from there); the
+    encoder's later jump back to the truth undoes that alarm's jump and raises nothing of its own."""
     mon = step_monitor(warn_deg=(20.0,) * 6, error_deg=(30.0,) * 6)
 
     def enc(t):
         q = motion(t)
-        if t >= 3.0:
-            q[2] += np.radians(6.0)  # stays
+        if 3.0 <= t < 11.0:
+            q[2] += np.radians(6.0)
         return q
 
     ts, lv = run(mon, 14.0, enc, estimate=biased)
@@ -493,7 +495,8 @@ def test_a_step_alarm_that_does_not_come_back_clears_after_the_hold_time():
     assert t_warn is not None and t_warn < 4.0
     t_ok = first(ts, (ts > t_warn) & (lv[:, 2] == Level.OK))
     assert t_ok is not None and abs(t_ok - (t_warn + 5.0)) < 2 * DT  # step_hold_s
-    assert (lv[ts > t_ok, 2] == Level.OK).all()  # the new discrepancy is the reference: not raised again
+    assert (lv[ts > t_ok, 2] == Level.OK).all()  # not raised again: neither while it lasts nor at the return (11 s)
+    assert (np.delete(lv, 2, axis=1) == Level.OK).all()
 
 
 def test_step_glitches_shorter_than_the_window_do_not_alarm_and_off_joints_never_do():
@@ -604,8 +607,7 @@ def test_an_encoder_jump_on_the_full_rate_stream_warns_alone_and_the_camera_can_
     assert 4.0 <= ts[k] < 4.0 + DT  # at once
     assert "jumped +10.0 deg between two samples" in msg[k], msg[k]
     assert (lv[(ts >= 4.0 + 1.5 + DT) & (ts < 7.0), 3] == Level.OK).all()  # cleared after the hold
-    k = np.flatnonzero(ts >= 7.0)[0]
-    assert lv[k, 3] == Level.WARN and "jumped -10.0 deg" in msg[k]  # the jump back is one too (the fault's end)
+    assert (lv[ts >= 7.0, 3] == Level.OK).all()  # the jump back undoes it: the encoder's return raises nothing
     assert (np.delete(lv, 3, axis=1) == Level.OK).all()
     # off: without the camera nothing raises it
     ts, lv, _ = feed(step_monitor(step_jump_warn=False, **cfg), vague)
@@ -615,3 +617,80 @@ def test_an_encoder_jump_on_the_full_rate_stream_warns_alone_and_the_camera_can_
     assert lv[np.flatnonzero(ts >= 4.0)[0], 3] == Level.WARN
     k = np.flatnonzero(lv[:, 3] == Level.ERROR)[0]
     assert 4.0 + 0.3 <= ts[k] <= 4.0 + 0.8 and "camera did not follow" in msg[k], msg[k]
+
+
+# --- the evidence check: the seeded fit's discrepancy over time --------------------------------------------------
+def _evidence_monitor(short=(5.0,) * 6, long=(3.0,) * 6, **kw):
+    return FaultMonitor(MonitorConfig(J, (90.0,) * 6, (120.0,) * 6, evidence_short_s=10.0, evidence_long_s=60.0,
+                                      evidence_short_warn_deg=short, evidence_long_warn_deg=long, **kw))
+
+
+def _run_evidence(mon, seeded_deg, t0=0.0, t1=20.0, rate=10.0, encoder=None):
+    """Frames at ``rate`` Hz with a perfect blind estimate and the seeded discrepancy ``seeded_deg(t)`` (6,) deg."""
+    enc = np.zeros(6) if encoder is None else encoder
+    out = []
+    for t in np.arange(t0, t1, 1.0 / rate):
+        reps = mon.update(t, enc, np.ones(6), enc, seeded=np.radians(seeded_deg(t)))
+        out.append((t, reps))
+    return out
+
+
+def test_a_lasting_offset_is_raised_by_the_evidence_once_the_window_has_filled():
+    mon = _evidence_monitor()
+    off = np.array([8.0, 0, 0, 0, 0, 0])
+    out = _run_evidence(mon, lambda t: off, t1=12.0)
+    first = next(t for t, reps in out if reps[0].level == Level.WARN)
+    assert first == pytest.approx(8.0, abs=0.11)  # 0.8 of the 10 s window: no verdict from a few frames
+    t, reps = out[-1]
+    r = reps[0]
+    assert r.raised_by == RaisedBy.EVIDENCE and r.evidence_level == Level.WARN
+    assert np.degrees(r.evidence) == pytest.approx(8.0) and r.evidence_window == 10.0
+    assert "the camera sees this joint -8.0 deg from the encoder over the last 10 s" in r.message
+    assert all(x.level == Level.OK for x in reps[1:])  # the fault's joint alone
+
+
+def test_the_evidence_ignores_bursts_and_the_noise_below_its_threshold():
+    rng = np.random.default_rng(3)
+    mon = _evidence_monitor(short=(5.0,) * 6, long=(5.0,) * 6)
+    noise = rng.normal(0, 2.0, size=(2000, 6))
+
+    def seeded(t):
+        d = noise[int(t * 10) % 2000].copy()
+        if 30.0 <= t < 30.5:
+            d[1] = 60.0  # half a second of a wild reading
+        return d
+    out = _run_evidence(mon, seeded, t1=120.0)
+    assert all(r.level == Level.OK for _, reps in out for r in reps)
+
+
+def test_the_evidence_raises_error_at_its_factor_and_clears_when_the_camera_agrees_again():
+    mon = _evidence_monitor(short=(5.0,) * 6, long=(180.0,) * 6)
+    out = _run_evidence(mon, lambda t: np.array([0, 0, 12.0 if t < 30 else 0.0, 0, 0, 0]), t1=50.0)
+    levels = {round(t, 1): reps[2].level for t, reps in out}
+    assert levels[10.0] == Level.ERROR  # 12 >= 2 x 5
+    assert levels[34.0] == Level.ERROR  # the window's median still holds the fault
+    assert levels[45.0] == Level.OK  # the whole window agrees: cleared
+
+
+def test_a_long_small_offset_is_found_by_the_long_window_only():
+    mon = _evidence_monitor(short=(5.0,) * 6, long=(3.0,) * 6)
+    out = _run_evidence(mon, lambda t: np.array([0, 0, 0, 0, 4.0, 0]), t1=60.0)
+    levels = [(t, reps[4]) for t, reps in out]
+    assert all(r.level == Level.OK for t, r in levels if t < 47.9)  # 0.8 of the 60 s window
+    assert levels[-1][1].level == Level.WARN and levels[-1][1].evidence_window == 60.0
+
+
+def test_no_encoder_value_is_no_evidence():
+    mon = _evidence_monitor()
+    enc = np.array([np.nan, 0, 0, 0, 0, 0])
+    out = _run_evidence(mon, lambda t: np.full(6, 8.0), t1=12.0, encoder=enc)
+    assert all(reps[0].level != Level.WARN for _, reps in out)
+    assert out[-1][1][1].level == Level.WARN
+
+
+def test_the_evidence_windows_are_checked():
+    with pytest.raises(ValueError, match="go together"):
+        MonitorConfig(J, WARN, ERROR, evidence_short_warn_deg=(5.0,) * 6)
+    with pytest.raises(ValueError, match="evidence windows"):
+        MonitorConfig(J, WARN, ERROR, evidence_short_warn_deg=(5.0,) * 6, evidence_long_warn_deg=(3.0,) * 6,
+                      evidence_short_s=20.0, evidence_long_s=10.0)

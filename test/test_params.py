@@ -7,6 +7,8 @@ from armpose_ros import params
 from armpose_ros.monitor import MonitorConfig
 
 # MonitorConfig field <- node parameter, where the names differ
+# fields that are None (the check off) in a bare MonitorConfig and the node's values from the parameters
+OPTIONAL = ("step_warn_deg", "step_error_deg", "evidence_short_warn_deg", "evidence_long_warn_deg")
 RENAMED = {"warn_deg": "warn_threshold_deg", "error_deg": "error_threshold_deg",
            "step_warn_deg": "step_warn_threshold_deg", "step_error_deg": "step_error_threshold_deg"}
 
@@ -27,7 +29,7 @@ def test_the_monitors_defaults_are_the_nodes():
     built = MonitorConfig.from_params(d)
     for f in dataclasses.fields(MonitorConfig):
         name = RENAMED.get(f.name, f.name)
-        if name in params.PARAMETERS and f.name not in ("step_warn_deg", "step_error_deg"):
+        if name in params.PARAMETERS and f.name not in OPTIONAL:
             assert getattr(bare, f.name) == getattr(built, f.name), f.name
     assert built.step_warn_deg == tuple(d["step_warn_threshold_deg"])
     assert built.stale_after_s == max(d["encoder_timeout_s"], d["persistence_s"])
@@ -43,7 +45,9 @@ def test_from_params_maps_every_monitor_parameter():
                "step_window_s": 0.7, "step_baseline_s": 3.0, "step_persistence_s": 0.2, "step_hold_s": 4.0,
                "step_encoder_fraction": 0.6, "step_jump_warn": False, "step_min_confidence": 0.1,
                "warn_threshold_deg": [5.0] * 6, "error_threshold_deg": [179.5] * 6,
-               "step_warn_threshold_deg": [4.0] * 6, "step_error_threshold_deg": [190.0] * 6}
+               "step_warn_threshold_deg": [4.0] * 6, "step_error_threshold_deg": [190.0] * 6,
+               "evidence_short_s": 5.0, "evidence_long_s": 40.0, "evidence_short_warn_deg": [9.0] * 6,
+               "evidence_long_warn_deg": [4.0] * 6, "evidence_error_factor": 3.0, "evidence_min_fill": 0.5}
     inverse = {v: k for k, v in RENAMED.items()}
     for name, value in changed.items():
         cfg = MonitorConfig.from_params({name: value})

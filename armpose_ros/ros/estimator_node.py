@@ -59,7 +59,8 @@ from ..sync import EncoderBuffer
 
 DEFAULT_MODEL = ("models", "kr6r900sixx.onnx")
 DEFAULT_CAMERA = ("config", "camera.yaml")
-STAGES = ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish")  # wait: arrival to a worker taking it
+# wait: arrival to a worker taking it; seeded: the fit from the encoder's pose, after the estimate is published
+STAGES = ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish", "seeded")
 LEVEL_BYTES = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN,
                Level.ERROR: DiagnosticStatus.ERROR, Level.STALE: DiagnosticStatus.STALE}
 
@@ -478,7 +479,7 @@ class EstimatorNode(Node):
         if self._points_pub is not None and self._points_pub.get_subscription_count() > 0:
             self._publish_points(msg, est)
         t_pub = time.perf_counter() - t1
-        enc = None
+        enc, jumps = None, None
         with self._lock:
             if comparable:
                 self._wait_for_encoder(stamp)
@@ -494,10 +495,17 @@ class EstimatorNode(Node):
                 # the encoder's jumps since the last frame, on its full-rate stream (the step check)
                 prev = self._last_processed_stamp
                 jumps = self.buffer.jumps(prev if prev is not None and prev < stamp else None, stamp)
+        # the image's verdict on the encoder: the same cloud fitted from the encoder's pose (outside the lock)
+        t_s = time.perf_counter()
+        seeded = self._seeded(est, enc)
+        t_seeded = time.perf_counter() - t_s
+        with self._lock:
+            if comparable:
                 # a level change, or a step alarm's new evidence (e.g. the camera now confirms an encoder jump),
                 # is published at once
                 before = [(r.level, r.step_event) for r in self.monitor.reports()]
-                self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc, jumps)
+                self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc, jumps,
+                                    seeded=None if seeded is None else seeded.discrepancy)
                 self._dirty |= [(r.level, r.step_event) for r in self.monitor.reports()] != before
                 self._last_processed_stamp = stamp
         if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0:
@@ -505,7 +513,7 @@ class EstimatorNode(Node):
             self._publish_debug(msg, rgb, est, enc)
             t_pub += time.perf_counter() - t2
         done = time.monotonic()
-        timings = {"wait": frame.wait_s, "decode": frame.decode_s, **est.timings, "publish": t_pub}
+        timings = {"wait": frame.wait_s, "decode": frame.decode_s, **est.timings, "seeded": t_seeded, "publish": t_pub}
         with self._lock:
             self.counts["processed"] += 1
             self._proc_rate.tick(done)
@@ -522,6 +530,18 @@ class EstimatorNode(Node):
         if self._dirty:  # a level may have changed: publish at once (the timer covers the rest)
             self._dirty = False
             self._maybe_publish_diagnostics()
+
+    def _seeded(self, est, enc):
+        """The estimator's seeded fit at the encoder's pose (None without an encoder value, or for an estimator
+        without one, e.g. a test double); a failure is an input problem, not a crash."""
+        fn = getattr(self.estimator, "seeded", None)
+        if enc is None or not callable(fn):
+            return None
+        try:
+            return fn(est, enc)
+        except ValueError as e:
+            self._problem("estimate", f"seeded fit failed: {e}")
+            return None
 
     def _wait_for_encoder(self, stamp: float) -> None:
         """Wait (lock held) up to sync_wait_s for a sample at or after ``stamp``, so that the encoder
@@ -639,6 +659,12 @@ class EstimatorNode(Node):
                       ("step warn threshold (deg)", _deg(self.monitor.step_warn[j] if self.monitor else math.nan)),
                       ("step error threshold (deg)", _deg(self.monitor.step_error[j] if self.monitor else math.nan)),
                       ("last step alarm", step_event_text(r.step_event)),
+                      ("seeded discrepancy (deg)", _deg(r.seeded)), ("evidence (deg)", _deg(r.evidence)),
+                      ("evidence window (s)", _num(r.evidence_window, 1)),
+                      ("evidence short warn threshold (deg)", _deg(self.monitor.evidence_warn[j, 0]
+                                                                   if self.monitor else math.nan)),
+                      ("evidence long warn threshold (deg)", _deg(self.monitor.evidence_warn[j, 1]
+                                                                  if self.monitor else math.nan)),
                       (f"checked at WARN, last {window} s (%)", _num(100 * cov_w[j], 1)),
                       (f"checked at ERROR, last {window} s (%)", _num(100 * cov_e[j], 1)),
                       ("image stamp (s)", _num(self._last_image_stamp, 6))]

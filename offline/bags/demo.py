@@ -142,13 +142,16 @@ class LiveTable:
 
 def print_score(s: dict, report: Path) -> None:
     print("\nscore")
-    print(f"  {'fault':44s} {'detected':10s} {'delay':>7s}  {'ERROR after':>11s}")
+    print(f"  {'fault':44s} {'detected':10s} {'delay':>7s}  {'ERROR after':>11s}  {'alarm up':>8s}  "
+          f"{'after the end':>13s}")
     for f in s["faults"]:
         what = f"{f['kind']} {f['joint_name']}{fault_size(f)}, {f['start']:.1f}-{f['end']:.1f} s"
         det = ("yes" if f["detected"] else "NO") + (" (STALE)" if f["kind"] == "dropout" and f["detected"] else "")
         d = f"{f['delay_s']:.2f} s" if f["delay_s"] is not None else "-"
         e = f"{f['error_delay_s']:.2f} s" if f.get("error_delay_s") is not None else "-"
-        print(f"  {what:44s} {det:10s} {d:>7s}  {e:>11s}")
+        share = f"{100 * f['alarm_share']:.0f} %" if f.get("alarm_share") is not None else "-"
+        after = f"{f['alarm_after_end_s']:.2f} s" if f.get("alarm_after_end_s") is not None else "-"
+        print(f"  {what:44s} {det:10s} {d:>7s}  {e:>11s}  {share:>8s}  {after:>13s}")
     fa = s["false_alarms"]
     print(f"  false alarms on healthy stretches ({s['healthy_min'] * 60:.0f} s): {fa['warn_or_error']} "
           f"(WARN or worse), {fa['error']} reaching ERROR; {len(s['isolation_errors'])} alarms on other joints "

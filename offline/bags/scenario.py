@@ -710,6 +710,12 @@ def _frames(sc: Scenario, motion: Motion, times: np.ndarray, want_vis: np.ndarra
 # --------------------------------------------------------------------------------------
 # the bag
 # --------------------------------------------------------------------------------------
+def render_frames(sc: Scenario, motion: Motion, times: np.ndarray, workers: int = 1):
+    """Yields (index, rgb) of the scenario's frames at ``times`` in order (the bag's images, without a bag)."""
+    for i, rgb, _vis in _frames(sc, motion, times, np.zeros(len(times), bool), workers):
+        yield i, rgb
+
+
 def _time(ts, ns: int):
     return ts.types["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
@@ -837,9 +843,25 @@ def _bar(total, enabled, name):
 
 
 def read_ground_truth(bag) -> dict:
-    """The ground truth of a scenario bag: ``faults.json`` in the folder, else its faults topic."""
-    from offline.bags.score import load_ground_truth
-    return load_ground_truth(bag)
+    """A scenario bag's ground truth: ``faults.json`` in its folder, else its ground-truth String topic."""
+    from armpose_ros.replay import Bag, typestore
+
+    bag = Path(bag)
+    f = bag / "faults.json" if bag.is_dir() else bag.with_name("faults.json")
+    if f.is_file():
+        return json.loads(f.read_text())
+    b = Bag(bag)
+    ts = typestore()
+    for t in b.info.topics.values():
+        if t.msgtype == "std_msgs/msg/String":
+            for m in b.messages([t.name]):
+                try:
+                    d = json.loads(ts.deserialize_cdr(m.data, m.msgtype).data)
+                except (ValueError, TypeError):
+                    continue
+                if isinstance(d, dict) and d.get("format") == FORMAT:
+                    return d
+    raise FileNotFoundError(f"{bag}: no faults.json and no ground-truth topic: not a scenario bag")
 
 
 # --------------------------------------------------------------------------------------

@@ -35,38 +35,22 @@ import numpy as np
 from armpose_ros.kinematics import wrap_angle as _wrap
 from armpose_ros.monitor import JUMP_ONLY, Check, Level, RaisedBy
 from armpose_ros.params import JOINTS, NODE_NAME
+from offline.bags.scenario import FAULT_KINDS as KINDS
+from offline.bags.scenario import read_ground_truth as load_ground_truth
 
 OK, WARN, ERROR, STALE = (int(v) for v in (Level.OK, Level.WARN, Level.ERROR, Level.STALE))
 LEVEL_NAMES = {int(v): v.name for v in Level}
 ESTIMATE_TOPIC = f"/{NODE_NAME}/joint_states"
-FORMAT = "armpose-scenario-v1"
+# a fault is detected by an alarm raised while it lasts, GRACE_S (the node's publishing) allowed after its end; an
+# alarm raised after that is a false one (RECOVERY_S: none of the time after a fault is left out), and how long an
+# alarm raised during the fault lingers after its end is reported per fault
+GRACE_S = 0.25
+RECOVERY_S = 0.0
 
 
 # --------------------------------------------------------------------------------------
 # reading
 # --------------------------------------------------------------------------------------
-def load_ground_truth(bag) -> dict:
-    """A scenario bag's ground truth: ``faults.json`` in its folder, else its ground-truth String topic."""
-    from armpose_ros.replay import Bag, typestore
-
-    bag = Path(bag)
-    f = bag / "faults.json" if bag.is_dir() else bag.with_name("faults.json")
-    if f.is_file():
-        return json.loads(f.read_text())
-    b = Bag(bag)
-    ts = typestore()
-    for t in b.info.topics.values():
-        if t.msgtype == "std_msgs/msg/String":
-            for m in b.messages([t.name]):
-                try:
-                    d = json.loads(ts.deserialize_cdr(m.data, m.msgtype).data)
-                except (ValueError, TypeError):
-                    continue
-                if isinstance(d, dict) and d.get("format") == FORMAT:
-                    return d
-    raise FileNotFoundError(f"{bag}: no faults.json and no ground-truth topic: not a scenario bag")
-
-
 def _stamp(h) -> float:
     return h.stamp.sec + h.stamp.nanosec * 1e-9
 
@@ -192,6 +176,28 @@ def _subtract(base: list[tuple[float, float]], cut: list[tuple[float, float]]) -
     return [(x, y) for x, y in out if y - x > 1e-9]
 
 
+def _alarm_share(ds: DiagSeries, j: int, a: float, b: float) -> float:
+    """The share of [a, b] during which joint j's published level was WARN or ERROR (the level holds until the next
+    status)."""
+    if b <= a or not len(ds.t):
+        return 0.0
+    edges = np.append(ds.t, max(b, ds.t[-1]))
+    on = 0.0
+    for k in range(len(ds.t)):
+        if ds.level[k, j] in (WARN, ERROR):
+            on += max(0.0, min(b, edges[k + 1]) - max(a, edges[k]))
+    return on / (b - a)
+
+
+def _alarm_after_end(ds: DiagSeries, j: int, onset: float, end: float) -> float:
+    """How long (s) the alarm episode of joint j that began at ``onset`` lasted past the fault's ``end`` (0: it ended
+    with the fault or before)."""
+    for t_on, t_off, _worst in _episodes(ds, j):
+        if t_on <= onset <= t_off or abs(t_on - onset) < 1e-9:
+            return round(max(0.0, t_off - end), 3)
+    return 0.0
+
+
 def _inside(t: float, iv) -> bool:
     return any(a <= t < b for a, b in iv)
 
@@ -256,7 +262,7 @@ def _low_confidence(ds: DiagSeries, k: int, j: int) -> bool:
     return ds.check is not None and str(ds.check[k, j]) == Check.LOW_CONFIDENCE.value
 
 
-def score_bag(bag, recording, *, recovery_s: float = 3.0, warmup_s: float = 1.0, grace_s: float = 1.0,
+def score_bag(bag, recording, *, recovery_s: float = RECOVERY_S, warmup_s: float = 1.0, grace_s: float = GRACE_S,
               out_dir=None, plots: bool = True, name: str | None = None) -> BagScore:
     bag, recording = Path(bag), Path(recording)
     gt = load_ground_truth(bag)
@@ -272,7 +278,7 @@ def score_bag(bag, recording, *, recovery_s: float = 3.0, warmup_s: float = 1.0,
 
 
 def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, session: dict | None = None,
-                 recovery_s: float = 3.0, warmup_s: float = 1.0, grace_s: float = 1.0, out_dir=None,
+                 recovery_s: float = RECOVERY_S, warmup_s: float = 1.0, grace_s: float = GRACE_S, out_dir=None,
                  plots: bool = True) -> BagScore:
     """:func:`score_bag` on series already read: ``truth``, ``enc``, ``est`` are (t, q) with t in s on the
     recording's clock, ``ds`` the statuses on the same clock (e.g. made offline by running the
@@ -291,7 +297,7 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
     fault_windows = []
     for f in gt["faults"]:
         a, b = float(f["start"]), float(f["end"])
-        fault_windows.append((a, b + recovery_s))
+        fault_windows.append((a, b + max(recovery_s, grace_s)))
         joints = list(range(6)) if f["joint"] == "all" else [int(f["joint"]) - 1]
         m_enc = (t_enc >= a) & (t_enc < b)
         true_at = np.stack([np.interp(t_enc[m_enc], t_true, q_true[:, j]) for j in range(6)], 1) \
@@ -328,6 +334,8 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
             res["image_stamp_delay_s"] = (round(float(ds.image_stamp[k] - t0 - a), 3)
                                           if k is not None and math.isfinite(ds.image_stamp[k]) else None)
             res["message"] = ds.message[k][j] if k is not None else None
+            res["alarm_share"] = round(_alarm_share(ds, j, a, b), 3)
+            res["alarm_after_end_s"] = _alarm_after_end(ds, j, float(ds.t[alarm[0]]), b) if alarm else None
             # how often the monitor could judge the joint against each threshold during the fault: a fault missed
             # while the estimate was too vague for the WARN threshold is a different miss from one it saw and let by
             for key, chk in (("warn_checked_fraction", warn_checked), ("error_checked_fraction", error_checked)):
@@ -356,13 +364,17 @@ def score_series(gt: dict, truth, enc, est, ds: DiagSeries, *, name: str, sessio
                 sc.false_alarms.append({"joint": JOINTS[j], "t": round(t_on, 3), "duration_s": round(t_off - t_on, 3),
                                         "level": LEVEL_NAMES[worst],
                                         "occluded": any(o["start"] <= t_on < o["end"] for o in gt["occlusions"])})
-    # time spent at ERROR in healthy stretches (also an alarm carried over from a fault)
+    # time spent at ERROR in healthy stretches by alarms raised there (one raised during a fault that lingers after it
+    # is the fault's alarm_after_end_s)
     if len(ds.t):
         edges = np.append(ds.t, max(dur, ds.t[-1]))
-        for k in range(len(ds.t)):
-            if (ds.level[k] == ERROR).any():
-                a, b = edges[k], edges[k + 1]
-                sc.error_time_healthy_s += sum(max(0.0, min(b, y) - max(a, x)) for x, y in healthy)
+        for j in range(6):
+            for t_on, _t_off, worst in _episodes(ds, j):
+                if worst != ERROR or not _inside(t_on, healthy):
+                    continue
+                for k in np.flatnonzero((ds.t >= t_on) & (ds.t <= _t_off) & (ds.level[:, j] == ERROR)):
+                    a, b = edges[k], edges[k + 1]
+                    sc.error_time_healthy_s += sum(max(0.0, min(b, y) - max(a, x)) for x, y in healthy)
 
     # --- occlusions
     for o in gt["occlusions"]:
@@ -420,7 +432,7 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
     fa_warn = [a for a in fa if a["level"] in ("WARN", "ERROR")]
     fa_err = [a for a in fa if a["level"] == "ERROR"]
     by_kind = {}
-    for k in ("offset", "drift", "stuck", "noise", "dropout"):
+    for k in KINDS:
         fk = [f for f in faults if f["kind"] == k]
         det = [f for f in fk if f["detected"]]
         delays = [f["delay_s"] for f in det]
@@ -429,7 +441,12 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                       "delay_median_s": round(float(np.median(delays)), 3) if delays else None,
                       "delay_max_s": round(float(np.max(delays)), 3) if delays else None,
                       "error_detected": sum(f.get("error_delay_s") is not None for f in fk),
-                      "camera_detected": sum(f.get("camera_delay_s") is not None for f in fk)}
+                      "camera_detected": sum(f.get("camera_delay_s") is not None for f in fk),
+                      "alarm_share_median": round(float(np.median([f["alarm_share"] for f in fk])), 3)
+                      if fk and all("alarm_share" in f for f in fk) else None,
+                      "alarm_after_end_max_s": round(float(np.max(after)), 3)
+                      if (after := [f["alarm_after_end_s"] for f in det if f.get("alarm_after_end_s") is not None])
+                      else None}
 
     def required(f):  # the acceptance: offsets >= 5 deg on joints 1-3, >= 10 deg on joints 4-5
         if f["kind"] != "offset" or f["joint"] == "all":
@@ -555,14 +572,17 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
     L += ["", "## Faults by kind", "", "Detected: WARN or ERROR on the faulty joint (STALE for a dropout); delay from "
           "the fault's start to the alarm on /diagnostics. Seen by the camera: an alarm with the camera's evidence (an "
           "absolute threshold, or a step the camera did not follow), not only the encoder's implausible jump "
-          f"(\"{JUMP_ONLY}\").", "",
-          "| kind | faults | detected | rate | delay median (s) | delay max (s) | reached ERROR | seen by the camera |",
-          "|---|---|---|---|---|---|---|---|"]
+          f"(\"{JUMP_ONLY}\"). Detection counts only an alarm raised while the fault lasts ({GRACE_S:g} s allowed "
+          "for publishing); an alarm raised after it is a false one. Alarm share: the median share of the fault's "
+          "duration with the alarm up; after the end: the longest an alarm raised during a fault stayed up after it.",
+          "", "| kind | faults | detected | rate | delay median (s) | delay max (s) | reached ERROR | seen by the "
+          "camera | alarm share | after the end max (s) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for k, v in s["faults_by_kind"].items():
         if v["count"]:
             L.append(f"| {k} | {v['count']} | {v['detected']} | {_fmt(v['detection_rate'])} | "
                      f"{_fmt(v['delay_median_s'])} | {_fmt(v['delay_max_s'])} | {v['error_detected']} | "
-                     f"{v.get('camera_detected', '-')} |")
+                     f"{v.get('camera_detected', '-')} | {_fmt(v.get('alarm_share_median'))} | "
+                     f"{_fmt(v.get('alarm_after_end_max_s'))} |")
     req = s["criteria"].get("offsets_detected_within_1s", {})
     ck = {True: [], False: []}
     for f in s["faults"]:
@@ -611,12 +631,14 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
                      f"{o['low_confidence_fraction']:.2f} | {_fmt(o['first_low_confidence_s'])} | "
                      f"{'yes' if o['any_error'] else 'no'} | {vis} |")
     L += ["", "## Every fault", "", "| bag | kind | joint | window (s) | size | detected | delay (s) | "
-          "ERROR delay (s) | camera delay (s) | max encoder error (deg) |", "|---|---|---|---|---|---|---|---|---|---|"]
+          "ERROR delay (s) | camera delay (s) | max encoder error (deg) | alarm share | after the end (s) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for f in s["faults"][:400]:
         L.append(f"| {f['bag']} | {f['kind']} | {f['joint_name']} | {f['start']:.1f}-{f['end']:.1f} | "
                  f"{_fmt(f['size'], 1)} {f['unit']} | {'yes' if f['detected'] else 'NO'} | {_fmt(f['delay_s'])} | "
                  f"{_fmt(f.get('error_delay_s'))} | {_fmt(f.get('camera_delay_s'))} | "
-                 f"{_fmt(f.get('max_encoder_error_deg'), 1)} |")
+                 f"{_fmt(f.get('max_encoder_error_deg'), 1)} | {_fmt(f.get('alarm_share'))} | "
+                 f"{_fmt(f.get('alarm_after_end_s'))} |")
     plots = [p for b in s["bags"] for p in b["plots"]]
     if plots:
         L += ["", "## Plots", ""]

@@ -182,7 +182,7 @@ class Recording:
                 lvl, why = st.judge(t, self.disc[k, j], warn_ok[k, j], error_ok[k, j], has_enc, start, warn[j],
                                     error[j], cfg)
                 step = st.judge_step(t, self.signed[k, j], self.encoder[k, j], self.conf[k, j], has_enc, s_warn[j],
-                                     s_error[j], cfg, self.jump[k, j])
+                                     s_error[j], cfg, self.jump[k, j], lvl in (Level.WARN, Level.ERROR))
                 out[k, j] = int(combined(lvl, step))
                 check[k, j] = WHY_CHECK[why] if why != "checked" else (
                     Check.WARN_AND_ERROR.value if warn_ok[k, j] else Check.ERROR_ONLY.value)

@@ -93,6 +93,21 @@ def test_offset_on_joint_2_gives_error_on_joint_2_alone_within_1s(ros_env, tmp_p
     assert ds.discrepancy[k, 1] >= ds.error_deg[1] or (jumped and 8.0 <= float(jumped.group(1)) <= 12.0), msg
 
 
+def test_an_offset_alarm_lasts_as_long_as_the_offset_and_the_encoders_return_raises_nothing(ros_env, tmp_path,
+                                                                                          estimator):
+    ds, gt = replay("test_offset_return_j2", tmp_path, estimator)
+    f = gt["faults"][0]
+    t_err = first(ds, lambda k: ds.level[k, 1] == ERROR)
+    assert t_err is not None and f["start"] <= t_err <= f["start"] + 1.0, t_err
+    during = (ds.t >= t_err) & (ds.t < f["end"])
+    assert (ds.level[during, 1] >= WARN).all(), "the alarm dropped while the offset lasted"
+    after = ds.t >= f["end"] + 1.5
+    assert after.any() and (ds.level[after, 1] == OK).all(), "an alarm after the encoder came back to the truth"
+    onsets = [float(ds.t[k]) for k in range(1, len(ds.t)) if ds.t[k] > f["end"]
+              and ds.level[k, 1] >= WARN and ds.level[k - 1, 1] < WARN]
+    assert not onsets, f"alarms raised after the offset ended: {onsets}"
+
+
 def test_stuck_joint_1_encoder_while_moving_gives_error(ros_env, tmp_path, estimator):
     ds, gt = replay("test_stuck_j1", tmp_path, estimator)
     f = gt["faults"][0]

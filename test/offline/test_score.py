@@ -132,7 +132,7 @@ def test_ground_truth_and_diagnostics_are_read(scenario_bag, recording):
 
 
 def test_score_of_a_known_recording(scenario_bag, recording, tmp_path):
-    sc = score_bag(scenario_bag, recording, out_dir=tmp_path, recovery_s=3.0, warmup_s=1.0)
+    sc = score_bag(scenario_bag, recording, out_dir=tmp_path, recovery_s=3.0, warmup_s=1.0, grace_s=1.0)
     off2, off4, drop = sc.faults
     assert off2["detected"] and off2["delay_s"] == pytest.approx(0.75) and off2["error_delay_s"] == pytest.approx(0.75)
     assert off2["image_stamp_delay_s"] == pytest.approx(0.70)
@@ -163,22 +163,25 @@ def test_score_of_a_known_recording(scenario_bag, recording, tmp_path):
 
 
 def test_false_alarm_on_a_healthy_stretch_and_the_report(scenario_bag, recording, tmp_path):
-    s, md, js = score([(scenario_bag, recording)], tmp_path, name="fd", recovery_s=1.0, title="known")
+    s, md, js = score([(scenario_bag, recording)], tmp_path, name="fd", recovery_s=1.0, grace_s=1.0, title="known")
     # with a 1 s recovery the a6 WARN at 10 s lies on a healthy stretch: one false alarm
     fa = s["false_alarms"]
     assert fa["warn_or_error"] == 1 and fa["error"] == 0 and fa["list"][0]["joint"] == "joint_a6"
     assert fa["list"][0]["duration_s"] == pytest.approx(0.75)
     assert s["healthy_min"] == pytest.approx((4 + 3 + 2 + 10) / 60.0, abs=1e-3)  # [1,5) [9,12) [15,17) [20,30)
     assert s["faults_by_kind"]["offset"] == {"count": 2, "detected": 1, "detection_rate": 0.5, "delay_median_s": 0.75,
-                                             "delay_max_s": 0.75, "error_detected": 1, "camera_detected": 1}
+                                             "delay_max_s": 0.75, "error_detected": 1, "camera_detected": 1,
+                                             "alarm_share_median": 0.375, "alarm_after_end_max_s": 1.5}
     c = s["criteria"]
     assert not c["offsets_detected_within_1s"]["pass"] and c["offsets_detected_within_1s"]["required"] == 2
     assert c["offsets_detected_within_1s"]["camera_confirmed_in_time"] == 0  # the a2 offset: by the camera at 1.25 s
     assert "joint_a4 +12 deg at 12.0 s (delay None; its statuses checked WARN in 69%, ERROR in 69%)" in \
         c["offsets_detected_within_1s"]["missed"][0]
-    # the a2 ERROR lasts until 9.5 s, 0.5 s into the healthy stretch that starts 1 s after the fault
-    assert not c["no_error_on_healthy_stretches"]["pass"]
-    assert c["no_error_on_healthy_stretches"]["error_time_s"] == pytest.approx(0.5)
+    # the a2 ERROR lasts until 9.5 s, 0.5 s into the healthy stretch that starts 1 s after the fault: the fault's
+    # alarm lingering (its alarm_after_end_s), not an ERROR raised on a healthy stretch
+    assert c["no_error_on_healthy_stretches"]["pass"]
+    assert c["no_error_on_healthy_stretches"]["error_time_s"] == 0.0
+    assert s["faults_by_kind"]["offset"]["alarm_after_end_max_s"] == pytest.approx(1.5)
     assert c["at_most_1_false_warn_per_minute"]["false_warn_per_minute"] == pytest.approx(60 / 19, abs=1e-3)
     assert not s["pass"]
     assert math.isclose(s["estimation_error_deg"]["all"]["joint_a6"]["rmse"], 10.0, abs_tol=1e-3)
@@ -240,3 +243,19 @@ def test_a_recording_without_the_check_key_is_refused(scenario_bag, tmp_path):
         w.write(cd, int(T0 * 1e9), ts.serialize_cdr(a, DA.__msgtype__))
     with pytest.raises(ValueError, match="no 'check' key"):
         read_diagnostics(out, "hw")
+
+
+def test_by_default_detection_is_during_the_fault_and_an_alarm_after_it_is_reported(scenario_bag, recording):
+    """The defaults: an alarm counts as a detection only while the fault lasts (0.25 s allowed for publishing); how
+    long it lingers after the fault's end, and the share of the fault it covered, are reported; nothing after a
+    fault is left out of the healthy time."""
+    sc = score_bag(scenario_bag, recording, plots=False)
+    off2, off4, drop = sc.faults
+    assert off2["detected"] and off2["alarm_share"] == pytest.approx((8.0 - 5.75) / 3.0, abs=1e-3)
+    assert off2["alarm_after_end_s"] == pytest.approx(1.5)  # ERROR until 9.5 s, the offset ended at 8 s
+    assert off4["alarm_share"] == 0.0 and off4["alarm_after_end_s"] is None
+    # healthy: [1, 30) less the faults [5, 8.25) [12, 14.25) [17, 19.25): 29 - 3.25 - 2.25 - 2.25 s
+    assert sc.healthy_s == pytest.approx(29.0 - 7.75)
+    # the a6 WARN raised at 10 s, after the a2 offset ended (8 s), is a false alarm now
+    assert [(a["joint"], a["t"]) for a in sc.false_alarms] == [("joint_a6", 10.0)]
+    assert sc.error_time_healthy_s == 0.0  # the a2 ERROR that lingers is the fault's (alarm_after_end_s)

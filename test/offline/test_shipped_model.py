@@ -11,7 +11,7 @@ from armpose_ros.metadata import ModelMetadata
 from armpose_ros.paths import data_file
 
 MODEL = data_file("models", "kr6r900sixx.onnx")
-# these check the shipped model; they switch on when models/kr6r900sixx.onnx is committed (the shipped model's own checks)
+# these check the shipped model; they switch on when models/kr6r900sixx.onnx is committed
 pytestmark = pytest.mark.skipif(not MODEL.is_file(), reason=f"no shipped model yet ({MODEL})")
 
 
