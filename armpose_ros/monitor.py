@@ -111,6 +111,7 @@ LOW_CONFIDENCE = "cannot be checked now (low confidence)"
 WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
 HELD = "level held until a check clears it"
 JUMP_ONLY = "the camera does not confirm it yet"  # in the message of an alarm raised by the encoder's jump alone
+STEP_JUMP_HOLD_S = 1.5  # an alarm raised by the encoder's jump alone, the camera not confirming it, lasts this long
 STEP_OFF = 180.0  # a step threshold this large (or larger) is never exceeded: the joint's step check is off
 COVERAGE_WINDOW_S = 10.0
 
@@ -310,7 +311,8 @@ class _Step:
     alone: bool = False  # raised by the encoder's jump alone (step_jump_warn), the camera not (yet) confirming it
     prior: float = 0.0  # the encoder jump of the last alarm, kept after it cleared until the encoder jumps back
 
-    def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig, jump: float | None = None) -> None:
+    def encoder(self, t: float, e: float, warn: float, cfg: MonitorConfig, jump: float | None = None,
+                error: float = np.inf) -> None:
         """An encoder value at a frame and the encoder's jump since the last frame: ``jump`` when the caller
         measured it on the encoder's full-rate stream (``sync.encoder_jumps``), else the frame value's distance from
         the constant-velocity prediction (the median velocity of the last three increments, so that one jump does
@@ -320,6 +322,8 @@ class _Step:
         self.last_jump = 0.0
         if jump is not None:
             self.last_jump = float(jump) if np.isfinite(jump) else 0.0
+        if self.enc is not None and t - self.enc[0] > cfg.step_window_s:
+            self.last_jump = 0.0  # across a gap in the encoder's values (a dropout) no jump can be measured
         if self.enc is not None and t - self.enc[0] > cfg.step_baseline_s:
             self.velocities.clear()  # a long gap: no prediction across it
         if self.enc is not None and t > self.enc[0]:
@@ -341,11 +345,14 @@ class _Step:
             self.prior = 0.0  # the encoder jumped back after its alarm cleared: a return to the truth, no new fault
             self.jumps.clear()
             return
-        if self.alone and t - self.raised_t >= cfg.step_hold_s:
+        if self.alone and t - self.raised_t >= STEP_JUMP_HOLD_S:
             self.restart()
+        pre = [r for tr, r in self.hist if tr >= t - cfg.step_persistence_s]
+        if pre and abs(float(np.median(pre))) >= min(error, 2 * warn) and self.last_jump * float(np.median(pre)) > 0 \
+                and abs(self.last_jump) >= 0.5 * abs(float(np.median(pre))):
+            return  # the encoder jumped towards what the camera saw, from far off: its return to the truth
         if jump is not None and cfg.step_jump_warn and self.level == Level.OK and abs(self.last_jump) >= warn:
             # no arm moves like that between two samples: WARN now, the camera may confirm it (ERROR) later
-            pre = [r for tr, r in self.hist if tr >= t - cfg.step_persistence_s]
             self.level, self.ref, self.raised_t, self.enc_jump = Level.WARN, \
                 float(np.median(pre)) if pre else np.nan, t, self.last_jump
             self.event, self.alone, self.below_since = (t, Level.WARN, self.last_jump, np.nan), True, None
@@ -393,13 +400,15 @@ class _Step:
                     continue
                 tj, jmp = self._encoder_jump(since - cfg.step_window_s, thr, cfg)
                 # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading; unless
-                # the joint was alarmed already and the jump brought the encoder most of its size back to what the
-                # camera sees: its return to the truth (the end of a stuck or drifting reading), not a new fault (on a
-                # joint at OK the same test would hide an offset of the camera's own error's sign)
-                back = alarmed and abs(b0) - abs(m) >= cfg.clear_fraction * abs(jmp)
+                # the jump brought the encoder most of its size back to what the camera sees, from an alarm or from a
+                # disagreement of the step ERROR threshold: its return to the truth (the end of a stuck or drifting
+                # reading), not a new fault (from a smaller disagreement the same test would hide an offset of the
+                # camera's own error's sign)
+                pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
+                pre = float(np.median(pre)) if pre.size else b0
+                back = (alarmed and abs(pre) - abs(m) >= cfg.clear_fraction * abs(jmp)) or \
+                    (abs(pre) >= error and abs(pre) - abs(m) >= 0.5 * abs(jmp))
                 if jmp * float(wrap_angle(m - b0)) < 0 and not back:
-                    pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
-                    pre = float(np.median(pre)) if pre.size else b0
                     size = max(self.value, abs(float(wrap_angle(m - pre))))  # also across the encoder's jump
                     if size >= error and abs(jmp) >= cfg.step_encoder_fraction * error:
                         lvl = Level.ERROR  # the jump is an ERROR's already (its run above started later)
@@ -489,7 +498,7 @@ class _Joint:
         encoder's jump since the last frame if measured, see ``_Step.encoder``); its level."""
         if cfg.step_warn_deg is None or not has_encoder or step_warn >= np.radians(STEP_OFF):
             return self.step.level
-        self.step.encoder(t, e, step_warn, cfg, jump)
+        self.step.encoder(t, e, step_warn, cfg, jump, step_error)
         if not (np.isfinite(r) and confidence >= cfg.step_min_confidence):
             return self.step.level
         return self.step.step(t, r, step_warn, step_error, cfg, alarmed)
@@ -682,7 +691,7 @@ def _step_message(level: Level, step: _Step) -> str:
 
 def _evidence_message(level: Level, ev: _Evidence) -> str:
     what = "possible encoder fault" if level == Level.ERROR else "WARN"
-    return (f"the camera sees this joint {np.degrees(-ev.value):+.1f} deg from the encoder over the last "
+    return (f"the camera sees this joint {np.degrees(ev.value):+.1f} deg from the encoder over the last "
             f"{ev.window:g} s (evidence check, {what})")
 
 

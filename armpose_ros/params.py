@@ -76,10 +76,12 @@ PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
                                "seconds)"),
     "evidence_long_s": (60.0, "evidence check: the long window (s), compared with evidence_long_warn_deg (small "
                               "lasting offsets and drifts, while the arm passes through several poses)"),
-    "evidence_short_warn_deg": ([180.0] * 6, "evidence check, per joint: WARN when the short window's median "
-                                             "seeded discrepancy reaches this (deg; 180: off)"),
-    "evidence_long_warn_deg": ([180.0] * 6, "evidence check, per joint: WARN when the long window's median seeded "
-                                            "discrepancy reaches this (deg; 180: off)"),
+    "evidence_short_warn_deg": ([7.0, 5.0, 12.5, 45.0, 56.0, 37.5],
+                                "evidence check, per joint: WARN when the short window's median seeded discrepancy "
+                                "reaches this (deg; 180: off; benchmarks/offset_recovery.py chose these)"),
+    "evidence_long_warn_deg": ([4.0, 3.5, 5.5, 24.0, 9.5, 12.5],
+                               "evidence check, per joint: WARN when the long window's median seeded discrepancy "
+                               "reaches this (deg; 180: off)"),
     "evidence_error_factor": (2.0, "evidence check: ERROR at this multiple of a window's WARN threshold"),
     "evidence_min_fill": (0.8, "evidence check: a window is judged once this fraction of it has passed"),
     "persistence_s": (0.5, "a threshold must be exceeded this long (image-stamp time) before the level is raised"),

@@ -181,7 +181,8 @@ def validate_margins(tune: list[dict], val: list[dict], cfg: dict) -> tuple[list
 
 def monitor_config(short, long, cfg: dict) -> MonitorConfig:
     """The node's monitor with the evidence thresholds given and the other checks off (the evidence alone)."""
-    p = dict(cfg, warn_threshold_deg=[179.0] * 6, error_threshold_deg=[180.0] * 6,
+    # the absolute thresholds beyond any discrepancy (179 deg is not off: a wrist or shoulder twin reaches it)
+    p = dict(cfg, warn_threshold_deg=[1000.0] * 6, error_threshold_deg=[2000.0] * 6,
              step_warn_threshold_deg=[180.0] * 6, step_error_threshold_deg=[180.0] * 6,
              evidence_short_warn_deg=list(short), evidence_long_warn_deg=list(long))
     return MonitorConfig.from_params(p)

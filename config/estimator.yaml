@@ -57,10 +57,11 @@ armpose_estimator:
 
     # Evidence check: the median, over a window, of the discrepancy of a fit seeded at the encoder's pose;
     # for the faults an encoder cannot see in itself (an offset present since start-up, a slow drift).
+    # Thresholds from healthy replays (benchmarks/offset_recovery.md: 0.63 false WARNs per 10 held-out minutes).
     evidence_short_s: 10.0
     evidence_long_s: 60.0
-    evidence_short_warn_deg: [180.0, 180.0, 180.0, 180.0, 180.0, 180.0]
-    evidence_long_warn_deg: [180.0, 180.0, 180.0, 180.0, 180.0, 180.0]
+    evidence_short_warn_deg: [7.0, 5.0, 12.5, 45.0, 56.0, 37.5]
+    evidence_long_warn_deg: [4.0, 3.5, 5.5, 24.0, 9.5, 12.5]
     evidence_error_factor: 2.0
     evidence_min_fill: 0.8
 

@@ -645,7 +645,7 @@ def test_a_lasting_offset_is_raised_by_the_evidence_once_the_window_has_filled()
     r = reps[0]
     assert r.raised_by == RaisedBy.EVIDENCE and r.evidence_level == Level.WARN
     assert np.degrees(r.evidence) == pytest.approx(8.0) and r.evidence_window == 10.0
-    assert "the camera sees this joint -8.0 deg from the encoder over the last 10 s" in r.message
+    assert "the camera sees this joint +8.0 deg from the encoder over the last 10 s" in r.message
     assert all(x.level == Level.OK for x in reps[1:])  # the fault's joint alone
 
 

@@ -41,10 +41,10 @@ from offline.bags.scenario import read_ground_truth as load_ground_truth
 OK, WARN, ERROR, STALE = (int(v) for v in (Level.OK, Level.WARN, Level.ERROR, Level.STALE))
 LEVEL_NAMES = {int(v): v.name for v in Level}
 ESTIMATE_TOPIC = f"/{NODE_NAME}/joint_states"
-# a fault is detected by an alarm raised while it lasts, GRACE_S (the node's publishing) allowed after its end; an
-# alarm raised after that is a false one (RECOVERY_S: none of the time after a fault is left out), and how long an
-# alarm raised during the fault lingers after its end is reported per fault
-GRACE_S = 0.25
+# a fault is detected by an alarm raised while it lasts (GRACE_S after its end allowed: none, an alarm at the end is the
+# encoder's return to the truth, not a detection); an alarm raised after it is a false one (RECOVERY_S: none of the
+# time after a fault is left out); how long an alarm raised during a fault lingers after its end is reported
+GRACE_S = 0.0
 RECOVERY_S = 0.0
 
 
@@ -448,8 +448,11 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                       if (after := [f["alarm_after_end_s"] for f in det if f.get("alarm_after_end_s") is not None])
                       else None}
 
-    def required(f):  # the acceptance: offsets >= 5 deg on joints 1-3, >= 10 deg on joints 4-5
-        if f["kind"] != "offset" or f["joint"] == "all":
+    def lasting(f):  # an offset present from the bag's first frame (a lost mastering): it never jumps
+        return f["kind"] == "offset" and float(f["start"]) <= 0.0
+
+    def required(f):  # the acceptance: offsets >= 5 deg on joints 1-3, >= 10 deg on joints 4-5 (the jumps)
+        if f["kind"] != "offset" or f["joint"] == "all" or lasting(f):
             return False
         j, s = int(f["joint"]), abs(float(f["size"]))
         return (j <= 3 and s >= 5.0) or (j in (4, 5) and s >= 10.0)
@@ -480,6 +483,11 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                                                      if f.get("warn_checked_fraction") is not None else "") + ")"
                                                   for f in req if f not in req_ok]},
     }
+    if any(lasting(f) for f in faults):  # found while they last, by the evidence over time (no jump to see)
+        lf = [f for f in faults if lasting(f)]
+        criteria["lasting_offsets_detected"] = {"pass": all(f["detected"] for f in lf), "count": len(lf),
+                                                "detected": sum(bool(f["detected"]) for f in lf),
+                                                "delays_s": [f["delay_s"] for f in lf]}
     if occlusions:
         criteria["occlusion_no_error"] = {"pass": not any(o["any_error"] for o in occlusions),
                                           "occlusions": len(occlusions)}
@@ -572,8 +580,8 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
     L += ["", "## Faults by kind", "", "Detected: WARN or ERROR on the faulty joint (STALE for a dropout); delay from "
           "the fault's start to the alarm on /diagnostics. Seen by the camera: an alarm with the camera's evidence (an "
           "absolute threshold, or a step the camera did not follow), not only the encoder's implausible jump "
-          f"(\"{JUMP_ONLY}\"). Detection counts only an alarm raised while the fault lasts ({GRACE_S:g} s allowed "
-          "for publishing); an alarm raised after it is a false one. Alarm share: the median share of the fault's "
+          f"(\"{JUMP_ONLY}\"). Detection counts only an alarm raised while the fault lasts; an alarm raised after it "
+          "is a false one. Alarm share: the median share of the fault's "
           "duration with the alarm up; after the end: the longest an alarm raised during a fault stayed up after it.",
           "", "| kind | faults | detected | rate | delay median (s) | delay max (s) | reached ERROR | seen by the "
           "camera | alarm share | after the end max (s) |", "|---|---|---|---|---|---|---|---|---|---|"]

@@ -242,7 +242,7 @@ def write_rows(path: Path, rows: list[dict]) -> None:
 
 def record(model: Path, run: Path, name: str, commit: str = "", images: int = 500, seed: int = CAMPAIGN_SEED_BASE,
            csv_path: Path = DEFAULT_CSV, png: Path | None = DEFAULT_PNG, resume_of: str | None = None,
-           distinct: int | None = None, progress: bool = True) -> dict:
+           distinct: int | None = None, progress: bool = True, cpu_hours: float | None = None) -> dict:
     """Evaluate ``model`` on the campaign's set, add this run's training to the row it continues, and put the
     row into the csv (replacing a row of the same name, in its place); then redraw the plot.  Returns the row."""
     model, run = Path(model), Path(run).resolve()
@@ -264,6 +264,8 @@ def record(model: Path, run: Path, name: str, commit: str = "", images: int = 50
 
     md = ModelMetadata.load(ModelFiles.beside(model).metadata)
     own = training_cost(run, md, name, distinct)  # before the evaluation: a missing log fails at once
+    if cpu_hours is not None:  # measured (the processes' CPU time), not each stage's wall clock x its threads
+        own["cpu_hours"] = float(cpu_hours)
     errors = accuracy(model, images, seed, progress)
     row = {"name": name, "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d"),
            "commit": commit, "run": str(run), "model": str(model), "resume_of": resume_of or "",
@@ -341,6 +343,9 @@ def main(argv=None):
     r.add_argument("--resume-of", default=None, help="the row this run continues: its training is added")
     r.add_argument("--distinct", type=int, default=None,
                    help="distinct training images of this run, when the model's metadata does not say")
+    r.add_argument("--cpu-hours", type=float, default=None,
+                   help="this run's training CPU hours as measured (default: each stage's wall clock x its threads, "
+                        "an upper bound on a shared machine)")
     r.add_argument("--no-progress", action="store_true")
     for s in (r, sub.add_parser("plot", help="draw the plot from the csv")):
         s.add_argument("--csv", type=Path, default=DEFAULT_CSV)
@@ -349,7 +354,7 @@ def main(argv=None):
     try:
         if a.cmd == "record":
             row = record(a.model, a.run, a.name, a.commit, a.images, a.seed, a.csv, a.png, a.resume_of, a.distinct,
-                         progress=not a.no_progress)
+                         progress=not a.no_progress, cpu_hours=a.cpu_hours)
             print(", ".join(f"{k}={_cell(row[k])}" for k in ("name", "cpu_hours", "images_seen", "distinct_images",
                                                               "val_mm", *(f"mae_tw_{j}" for j in JOINTS))))
         else:

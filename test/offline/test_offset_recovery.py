@@ -68,3 +68,13 @@ def test_a_lasting_offset_is_found_and_the_healthy_replay_is_quiet(orc):
     assert det["10"]["median_discrepancy_fraction"] == pytest.approx([1.0] * 6, abs=0.05)
     assert det["10"]["other_joints_warned"] == [0] * 6
     assert orc.smallest(det, "60") == [5.0] * 6
+
+
+def test_the_nodes_evidence_thresholds_are_the_benchmarks():
+    """The node's defaults are the thresholds the committed benchmark chose and scored."""
+    import json
+
+    r = json.loads((ROOT / "benchmarks" / "results" / "offset_recovery.json").read_text())
+    d = defaults()
+    assert d["evidence_short_warn_deg"] == r["short_warn_deg"] and d["evidence_long_warn_deg"] == r["long_warn_deg"]
+    assert all(d[k] == v for k, v in r["config"].items())  # the windows it was scored with

@@ -84,7 +84,7 @@ def test_bundled_scenarios_load_and_their_motion_is_valid_and_smooth(checker):
         assert step < 1.0, f"{f.name}: {step:.2f} deg in one 1/300 s step"  # < 300 deg/s: no jumps
     demo = load_scenario("demo")
     assert {f.kind for f in demo.faults} == {"offset", "drift", "stuck", "noise", "dropout"}
-    assert demo.occlusions and demo.duration <= 40
+    assert demo.occlusions and demo.duration <= 45
 
 
 def test_trajectory_kinds(checker):

@@ -246,16 +246,16 @@ def test_a_recording_without_the_check_key_is_refused(scenario_bag, tmp_path):
 
 
 def test_by_default_detection_is_during_the_fault_and_an_alarm_after_it_is_reported(scenario_bag, recording):
-    """The defaults: an alarm counts as a detection only while the fault lasts (0.25 s allowed for publishing); how
-    long it lingers after the fault's end, and the share of the fault it covered, are reported; nothing after a
-    fault is left out of the healthy time."""
+    """The defaults: an alarm counts as a detection only while the fault lasts; how long it lingers after the fault's
+    end, and the share of the fault it covered, are reported; nothing after a fault is left out of the healthy
+    time."""
     sc = score_bag(scenario_bag, recording, plots=False)
     off2, off4, drop = sc.faults
     assert off2["detected"] and off2["alarm_share"] == pytest.approx((8.0 - 5.75) / 3.0, abs=1e-3)
     assert off2["alarm_after_end_s"] == pytest.approx(1.5)  # ERROR until 9.5 s, the offset ended at 8 s
     assert off4["alarm_share"] == 0.0 and off4["alarm_after_end_s"] is None
-    # healthy: [1, 30) less the faults [5, 8.25) [12, 14.25) [17, 19.25): 29 - 3.25 - 2.25 - 2.25 s
-    assert sc.healthy_s == pytest.approx(29.0 - 7.75)
+    # healthy: [1, 30) less the faults [5, 8) [12, 14) [17, 19): 29 - 3 - 2 - 2 s
+    assert sc.healthy_s == pytest.approx(29.0 - 7.0)
     # the a6 WARN raised at 10 s, after the a2 offset ended (8 s), is a false alarm now
     assert [(a["joint"], a["t"]) for a in sc.false_alarms] == [("joint_a6", 10.0)]
     assert sc.error_time_healthy_s == 0.0  # the a2 ERROR that lingers is the fault's (alarm_after_end_s)

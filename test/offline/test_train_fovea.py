@@ -141,7 +141,8 @@ def test_fovea_training_learns_exports_and_runs_in_the_runtime(fovea_data, tmp_p
 
     th = r["suggested_thresholds"]  # from the errors the monitor would see, by the evaluation's own rule
     e_mon = monitor_errors(md.robot, raw["rand_q_refine"], raw["rand_q_true"])
-    assert np.all(e_mon <= e_tw + 1e-9)  # the twin nearest the truth: never worse than the wrist-resolved one
+    # the twin nearest the truth by the summed discrepancy: never farther, in that sum, than the wrist-resolved one
+    assert np.all(e_mon.sum(1) <= e_tw.sum(1) + 1e-6)
     again = suggest_thresholds(e_mon, raw["rand_confidence_refine"])
     assert th["warn_threshold_deg"] == again["warn_threshold_deg"]
     assert th["error_threshold_deg"] == again["error_threshold_deg"]
