@@ -348,8 +348,9 @@ class _Step:
         if self.alone and t - self.raised_t >= STEP_JUMP_HOLD_S:
             self.restart()
         pre = [r for tr, r in self.hist if tr >= t - cfg.step_persistence_s]
-        if pre and abs(float(np.median(pre))) >= min(error, 2 * warn) and self.last_jump * float(np.median(pre)) > 0 \
-                and abs(self.last_jump) >= 0.5 * abs(float(np.median(pre))):
+        before = float(np.median(pre)) if pre else 0.0  # the discrepancy just before this sample
+        if abs(before) >= min(error, 2 * warn) and self.last_jump * before > 0 and \
+                abs(self.last_jump) >= 0.5 * abs(before):
             return  # the encoder jumped towards what the camera saw, from far off: its return to the truth
         if jump is not None and cfg.step_jump_warn and self.level == Level.OK and abs(self.last_jump) >= warn:
             # no arm moves like that between two samples: WARN now, the camera may confirm it (ERROR) later

@@ -121,32 +121,6 @@ def window_medians(t: np.ndarray, d: np.ndarray, h: float, fill: float) -> np.nd
 MARGINS = (1.1, 1.25, 1.5, 2.0, 3.0, 4.0)
 
 
-def pick_thresholds(trajs: list[dict], cfg: dict, allowed: int = 0) -> tuple[list, list, dict]:
-    """Per joint, for the short and the long window: the largest healthy window median of the tuning trajectories
-    times a margin (deg, 0.5 steps; 179: off).  The margin, per joint and window, is the smallest of MARGINS with at
-    most ``allowed`` leave-one-out false alarms: each trajectory judged by the threshold the others give (the healthy
-    maxima have heavy tails, so the largest of a few trajectories says little of the next one).  ``allowed`` is per
-    joint and window, so the whole monitor's budget is 12 times it."""
-    minutes = sum(float(tr["t"][-1] - tr["t"][0]) for tr in trajs) / 60.0
-    out, margins = [], {}
-    for name, h in (("short", cfg["evidence_short_s"]), ("long", cfg["evidence_long_s"])):
-        worst = np.zeros((len(trajs), 6))
-        for i, tr in enumerate(trajs):
-            for j in range(6):
-                m = window_medians(tr["t"], np.degrees(tr["d0"][:, j]), h, cfg["evidence_min_fill"])
-                worst[i, j] = np.nanmax(m) if np.isfinite(m).any() else 0.0
-        thr, mj = [], []
-        for j in range(6):
-            others = np.array([np.delete(worst[:, j], i).max() for i in range(len(trajs))])
-            margin = next((g for g in MARGINS if (worst[:, j] >= g * others).sum() <= allowed), None)
-            mj.append(margin)
-            thr.append(179.0 if margin is None else
-                       float(min(179.0, max(1.0, math.ceil(2 * worst[:, j].max() * margin) / 2))))
-        out.append(thr)
-        margins[name] = mj
-    return out[0], out[1], {"margins": margins, "loo_allowed_false": allowed, "tune_min": round(minutes, 2)}
-
-
 def healthy_maxima(trajs: list[dict], cfg: dict) -> np.ndarray:
     """(2, 6): per window (short, long) and joint, the largest healthy window median (deg) over the trajectories."""
     worst = np.zeros((2, 6))
@@ -293,13 +267,9 @@ def markdown(r: dict) -> str:
 
 def _margins_line(r: dict) -> str:
     tu = r["tuning"]
-    if "validation_min" in tu:
-        return (f"Each threshold is the tuning set's largest healthy window median times a margin per joint, the "
-                f"smallest of {list(MARGINS)} with no false WARN on {r['n_validate']} validation trajectories "
-                f"({tu['validation_min']:.1f} min; none: off): {tu['margins']['short']}.")
-    return (f"Margins over the tuning set's largest healthy window median, chosen leave-one-out (at most "
-            f"{tu['loo_allowed_false']} trajectories of {r['n_tune']} above the others' threshold; none: off): short "
-            f"{tu['margins']['short']}, long {tu['margins']['long']}.")
+    return (f"Each threshold is the tuning set's largest healthy window median times a margin per joint, the "
+            f"smallest of {list(MARGINS)} with no false WARN on {r['n_validate']} validation trajectories "
+            f"({tu['validation_min']:.1f} min; none: off): {tu['margins']['short']}.")
 
 
 def plot(r: dict, png: Path) -> None:
@@ -330,13 +300,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tune", type=int, default=20, help="trajectories whose healthy maxima the thresholds scale")
     ap.add_argument("--validate", type=int, default=20,
-                    help="trajectories that choose each joint's margin over the tuning maxima (0: leave-one-out)")
+                    help="trajectories that choose each joint's margin over the tuning maxima")
     ap.add_argument("--test", type=int, default=20, help="held-out trajectories that are scored")
     ap.add_argument("--duration", type=float, default=95.0, help="seconds per trajectory")
     ap.add_argument("--rate", type=float, default=10.0, help="camera frames a second")
     ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--allowed", type=int, default=0,
-                    help="tuning trajectories, per joint and window, that may exceed the threshold the others give")
     ap.add_argument("--workers", type=int, default=2, help="render processes")
     ap.add_argument("--out", type=Path, default=RESULTS)
     a = ap.parse_args(argv)
@@ -349,14 +317,13 @@ def main(argv=None) -> int:
     trial_s = max(HORIZONS_S)
     if a.duration < trial_s:
         sys.exit(f"--duration {a.duration}: a trial needs {trial_s:g} s")
-    if a.validate:
-        short, long, tuning = validate_margins(trajs[:a.tune], trajs[a.tune:a.tune + a.validate], cfg)
-    else:
-        short, long, tuning = pick_thresholds(trajs[:a.tune], cfg, a.allowed)
+    if a.tune < 1 or a.validate < 1:
+        sys.exit("--tune and --validate need at least one trajectory each")
+    short, long, tuning = validate_margins(trajs[:a.tune], trajs[a.tune:a.tune + a.validate], cfg)
     res = {"date": time.strftime("%Y-%m-%d", time.gmtime()), "cpu": cpu_name(), "commit": _commit(),
            "args": " ".join(argv if argv is not None else sys.argv[1:]), "n_tune": a.tune, "n_validate": a.validate,
            "n_test": a.test,
-           "duration_s": a.duration, "rate": a.rate, "allowed": a.allowed, "tuning": tuning, "trial_s": trial_s,
+           "duration_s": a.duration, "rate": a.rate, "tuning": tuning, "trial_s": trial_s,
            "tune_min": round(sum(float(t["t"][-1] - t["t"][0]) for t in trajs[:a.tune]) / 60, 2),
            "config": {k: cfg[k] for k in ("evidence_short_s", "evidence_long_s", "evidence_error_factor",
                                           "evidence_min_fill", "clear_fraction")},
