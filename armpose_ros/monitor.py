@@ -572,7 +572,9 @@ class FaultMonitor:
         jumps = [None] * n if encoder_jump is None else np.asarray(encoder_jump, dtype=float).reshape(n)
         sd = np.full(n, np.nan) if seeded is None else np.asarray(seeded, dtype=float).reshape(n)
         sd = np.where(np.isfinite(enc), sd, np.nan)
-        est, d = nearest_twin(est, enc, self.equivalent)
+        # of the image twins, the one nearest the pose the image shows near the encoder (the seeded fit's, where there
+        # is one): a large fault on one joint then stays on that joint instead of making a twin look nearer
+        est, d = nearest_twin(est, enc, self.equivalent, ref=np.where(np.isfinite(sd), enc + sd, enc))
         signed = wrap_angle(est - enc)
         # the step check reads the seeded fit's discrepancy where there is one: it stays in the encoder's basin, so it
         # does not switch between the image twins as the blind estimate can
@@ -644,9 +646,11 @@ class FaultMonitor:
         return [r.level for r in self.reports()]
 
 
-def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.ndarray, np.ndarray]:
-    """Of the estimate (dof,) and its image twins (``equivalent(est)``) the one nearest the encoder (dof,),
-    and its per-joint discrepancies ``|wrap(twin - encoder)|``.
+def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None, ref=None) -> tuple[np.ndarray, np.ndarray]:
+    """Of the estimate (dof,) and its image twins (``equivalent(est)``) the one nearest ``ref`` (dof,; default the
+    encoder), and its per-joint discrepancies from the encoder ``|wrap(twin - encoder)|``.  The monitor's ``ref`` is
+    the encoder-seeded fit's pose: the image's own reading near the encoder, so that the choice rests on the image
+    (a fault moves the seeded fit away from the encoder on the faulty joint only), not on the encoder alone.
 
     The sum of the discrepancies over the joints that some twin changes (and that have an encoder value)
     decides: a fault on another joint adds the same to every candidate, and a twin moves the joints it
@@ -664,15 +668,16 @@ def nearest_twin(est: np.ndarray, enc: np.ndarray, equivalent=None) -> tuple[np.
     twins = [np.asarray(tw, dtype=float).reshape(est.shape) for tw in twins if tw is not None]
     if not twins:
         return est, d
-    moved = np.any([np.abs(wrap_angle(tw - est)) > 1e-9 for tw in twins], axis=0) & np.isfinite(enc)
+    ref = enc if ref is None else np.where(np.isfinite(ref), ref, enc)
+    moved = np.any([np.abs(wrap_angle(tw - est)) > 1e-9 for tw in twins], axis=0) & np.isfinite(ref)
     if not moved.any():
         return est, d
-    best, best_d = est, d
+    best, best_r = est, np.abs(wrap_angle(est - ref))
     for tw in twins:
-        dt = np.abs(wrap_angle(tw - enc))
-        if dt[moved].sum() < best_d[moved].sum():
-            best, best_d = tw, dt
-    return best, best_d
+        r = np.abs(wrap_angle(tw - ref))
+        if r[moved].sum() < best_r[moved].sum():
+            best, best_r = tw, r
+    return best, np.abs(wrap_angle(best - enc))
 
 
 def combined(level: Level, step_level: Level) -> Level:

@@ -424,6 +424,25 @@ def test_the_twin_is_found_with_the_wrist_read_badly_and_near_a_limit():
     assert robot.shoulder_twin(np.radians([-20.0, 30.0, 0.0, 0.0, 0.0, 0.0])) is None  # joint 2 -210: no twin
 
 
+def test_a_large_fault_stays_on_its_joint_when_a_twin_is_nearer_the_encoder():
+    """Fault isolation: a twin that differs from the reading by 30 deg on joint 1 and 8 deg on joint 2, and an
+    encoder 25 deg off on joint 1.  Chosen by nearness to the encoder, the twin wins (5 + 8 < 25 + 0 deg) and
+    puts the discrepancy on joint 2 while joint 1 looks right; chosen by the encoder-seeded fit, which the image
+    takes back to the truth on joint 1, the reading wins and only joint 1 is raised."""
+    from armpose_ros.monitor import nearest_twin
+
+    truth = np.radians([10.0, -40.0, 30.0, 20.0, 30.0, 40.0])
+    twin = lambda q: q + np.radians([30.0, 8.0, 0, 0, 0, 0])  # noqa: E731
+    enc = truth + np.radians([25.0, 0, 0, 0, 0, 0])
+    _, d_enc = nearest_twin(truth, enc, twin)
+    assert np.degrees(d_enc[0]) < 6 and np.degrees(d_enc[1]) > 7  # the old choice: moved onto joint 2
+    mon = monitor()
+    for t in np.arange(0.0, 3.0, DT):
+        reps = mon.update(t, truth, np.ones(6), enc, seeded=truth - enc)
+    assert [r.level for r in reps] == [Level.ERROR] + [Level.OK] * 5, [r.message for r in reps]
+    assert np.isclose(np.degrees(reps[0].discrepancy), 25.0)
+
+
 # --- the step check: an encoder jumping against the camera, below the absolute thresholds
 STEP = dict(warn_deg=(10.0,) * 6, error_deg=(20.0,) * 6, step_warn_deg=(3.0,) * 6, step_error_deg=(8.0,) * 6,
             step_window_s=0.5, step_baseline_s=1.0, step_persistence_s=0.3, step_hold_s=5.0)

@@ -889,9 +889,37 @@ def fault_list(rng: np.random.Generator, per_kind: int) -> list[dict]:
     return [faults[i] for i in order]
 
 
+# the faults an encoder cannot see in itself, which never jump: an offset present from a bag's first frame (a lost
+# mastering) on each joint, at the smallest size the offset-recovery benchmark finds within 60 s of motion with
+# probability 0.95 (benchmarks/results/offset_recovery.md, the shipped model: joint 4 from 45 deg), for LASTING_S;
+# and a drift from zero at SLOW_DRIFT_DEG_S on each joint, from a bag's SLOW_DRIFT_START_S to its end
+LASTING_DEG = (10.0, 5.0, 10.0, 45.0, 20.0, 20.0)
+LASTING_S = 60.0
+SLOW_DRIFT_DEG_S = 0.5
+SLOW_DRIFT_START_S, SLOW_DRIFT_END_S = 5.0, 45.0
+
+
+def never_jumping(seed: int) -> list[dict]:
+    """One bag per joint with an offset from its first frame to its end, and one with a slow drift from zero."""
+    rng = np.random.default_rng([seed, 0x1A57])
+    bags = []
+    for j, size in enumerate(LASTING_DEG, start=1):
+        bags.append({"name": f"fd_{seed}_lasting_a{j}", "seed": seed * 1000 + 500 + j, "compression": "zstd",
+                     "duration": LASTING_S, "trajectory": {"kind": "smooth", "speed_fraction": 0.25},
+                     "faults": [{"kind": "offset", "joint": j, "start": 0.0, "end": LASTING_S,
+                                 "size": float(size * rng.choice([-1, 1]))}], "occlusions": []})
+    for j in range(1, 7):
+        bags.append({"name": f"fd_{seed}_slowdrift_a{j}", "seed": seed * 1000 + 600 + j, "compression": "zstd",
+                     "duration": SLOW_DRIFT_END_S, "trajectory": {"kind": "smooth", "speed_fraction": 0.25},
+                     "faults": [{"kind": "drift", "joint": j, "start": SLOW_DRIFT_START_S, "end": SLOW_DRIFT_END_S,
+                                 "size": float(SLOW_DRIFT_DEG_S * rng.choice([-1, 1]))}], "occlusions": []})
+    return bags
+
+
 def plan(seed: int, per_kind: int, healthy_min: float, bag_length: float, recovery_s: float = 3.0,
-         warmup_s: float = 3.0) -> list[dict]:
-    """Scenario dicts (offline.bags.scenario) for the whole run."""
+         warmup_s: float = 3.0, never_jump: bool = True) -> list[dict]:
+    """Scenario dicts (offline.bags.scenario) for the whole run: bags of faults of every kind between healthy
+    stretches, then (``never_jump``) the faults that never jump, :func:`never_jumping`."""
     rng = np.random.default_rng(seed)
     faults = fault_list(rng, per_kind)
     gap = max(5.0, healthy_min * 60.0 / len(faults) * 1.1)  # healthy seconds before each fault (10 % margin)
@@ -924,7 +952,7 @@ def plan(seed: int, per_kind: int, healthy_min: float, bag_length: float, recove
         cur["faults"].append(f)
         t = f["end"] + recovery_s
         k += 1
-    return bags
+    return bags + (never_jumping(seed) if never_jump else [])
 
 
 def main(argv=None) -> int:

@@ -425,6 +425,20 @@ def _err_stats(e: np.ndarray) -> dict:
     return out
 
 
+NEVER_JUMPING = ("offset from start", "slow drift")
+SLOW_DRIFT_DEG_S = 1.0  # a drift at most this fast is reported as its own kind: the step check cannot see it
+
+
+def category(f: dict) -> str:
+    """A fault's row in the report: its kind, or one of :data:`NEVER_JUMPING` (an offset present from the bag's
+    first frame, a drift of at most SLOW_DRIFT_DEG_S), the faults found by the evidence over time alone."""
+    if f["kind"] == "offset" and float(f["start"]) <= 0.0:
+        return NEVER_JUMPING[0]
+    if f["kind"] == "drift" and abs(float(f["size"])) <= SLOW_DRIFT_DEG_S:
+        return NEVER_JUMPING[1]
+    return f["kind"]
+
+
 def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str = "fault detection") -> dict:
     faults = [dict(f, bag=s.name) for s in scores for f in s.faults]
     healthy_min = sum(s.healthy_s for s in scores) / 60.0
@@ -432,8 +446,10 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
     fa_warn = [a for a in fa if a["level"] in ("WARN", "ERROR")]
     fa_err = [a for a in fa if a["level"] == "ERROR"]
     by_kind = {}
-    for k in KINDS:
-        fk = [f for f in faults if f["kind"] == k]
+    for k in (*KINDS, *NEVER_JUMPING):
+        fk = [f for f in faults if category(f) == k]
+        if not fk and k in NEVER_JUMPING:
+            continue
         det = [f for f in fk if f["detected"]]
         delays = [f["delay_s"] for f in det]
         by_kind[k] = {"count": len(fk), "detected": len(det),
@@ -488,6 +504,15 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
         criteria["lasting_offsets_detected"] = {"pass": all(f["detected"] for f in lf), "count": len(lf),
                                                 "detected": sum(bool(f["detected"]) for f in lf),
                                                 "delays_s": [f["delay_s"] for f in lf]}
+    slow = [f for f in faults if category(f) == NEVER_JUMPING[1]]
+    if slow:  # a drift from zero: no jump either, found by the evidence before the drift ends
+        criteria["slow_drifts_detected"] = {"pass": all(f["detected"] for f in slow), "count": len(slow),
+                                            "detected": sum(bool(f["detected"]) for f in slow),
+                                            "missed": [f"{f['bag']}: {f['joint_name']} {f['size']:+g} deg/s"
+                                                       for f in slow if not f["detected"]]}
+    iso_error = [i for s in scores for i in s.isolation if i["level"] == "ERROR"]
+    criteria["no_error_on_other_joints"] = {"pass": not iso_error, "errors": len(iso_error),
+                                            "warnings": sum(len(s.isolation) for s in scores) - len(iso_error)}
     if occlusions:
         criteria["occlusion_no_error"] = {"pass": not any(o["any_error"] for o in occlusions),
                                           "occlusions": len(occlusions)}
