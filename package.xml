@@ -23,6 +23,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-onnxruntime-pip</exec_depend>
+  <exec_depend>python3-aiohttp</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

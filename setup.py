@@ -23,6 +23,8 @@ setup(
         (f"share/{package_name}/models", files("models/*")),
         (f"share/{package_name}/launch", files("launch/*.py")),
     ],
+    # the dashboard's page and its vendored chart library (armpose_ros/dashboard/static/vendor/uplot/VERSION)
+    package_data={f"{package_name}.dashboard": ["static/*.*", "static/vendor/uplot/*"]},
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="armpose_ros maintainers",
@@ -31,5 +33,6 @@ setup(
     license="Apache-2.0",
     tests_require=["pytest"],
     entry_points={"console_scripts": ["estimator = armpose_ros.ros.estimator_node:main",
-                                    "replay = armpose_ros.ros.replay_node:main"]},
+                                    "replay = armpose_ros.ros.replay_node:main",
+                                    "dashboard = armpose_ros.ros.dashboard_node:main"]},
 )

@@ -133,3 +133,24 @@ def resolve(given: Mapping[str, object] | None = None) -> dict[str, object]:
         raise ParameterError(f"not parameters of the {NODE_NAME} node: {', '.join(bad)} "
                              f"(armpose_ros.params lists those it has)")
     return defaults() | given
+
+
+# --- the dashboard node (``ros2 run armpose_ros dashboard``): its own process, read once at start-up -------------
+DASHBOARD_NODE_NAME = "armpose_dashboard"
+DASHBOARD_PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
+    "host": ("127.0.0.1", "address the web page is served on; loopback by default. Any other address needs a token "
+                          "(start-up is refused without one)"),
+    "port": (8080, "TCP port of the web page (0: any free port; the log says which)"),
+    "token": ("", "access token: every request must carry it (?token=, a Bearer header, or the cookie the page "
+                  "sets); empty: the ARMPOSE_DASHBOARD_TOKEN environment variable, else none (loopback only)"),
+    "estimator_name": (NODE_NAME, "the estimator node whose statuses are shown (their names start with it)"),
+    "debug_image_topic": (f"/{NODE_NAME}/debug_image", "the estimator's operator overlay (sensor_msgs/Image) "
+                                                       "shown as the live view"),
+    "max_fps": (10.0, "live view: at most this many JPEG frames a second to each browser"),
+    "jpeg_quality": (80, "live view: JPEG quality (1-100)"),
+    "history_s": (600.0, "seconds of per-joint discrepancy history kept for the strip charts"),
+    "alarm_log_size": (500, "alarms kept in the alarm log (the oldest are dropped)"),
+    "estimator_timeout_s": (3.0, "no diagnostics from the estimator for this long (s): the page's banner says it "
+                                 "is gone"),
+    "image_timeout_s": (2.0, "no live image for this long (s): the live view says so"),
+}.items()}
