@@ -135,3 +135,24 @@ def colcon_install(tmp_path_factory):
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     return work / "install"
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """Headless Chromium from the system packages (``make setup`` installs it with apt) driven by Playwright; the
+    test is skipped, saying why, where either is missing (Playwright's own browser download is not used)."""
+    import shutil
+
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.skip("chromium is not installed (apt-get install -y chromium, or make setup)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -r requirements-dev.txt, or make setup)")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=["--no-sandbox", "--disable-gpu"])
+        try:
+            yield browser
+        finally:
+            browser.close()
