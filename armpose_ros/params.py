@@ -111,6 +111,8 @@ PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
                                       "drivers; Fast DDS loses most large frames over best effort) or best_effort "
                                       "(needed for a best-effort publisher)"),
     "publish_debug_image": (True, "publish ~/debug_image, the operator overlay (only drawn while subscribed)"),
+    "debug_image_max_hz": (10.0, "~/debug_image is drawn at most this often (Hz; an operator view needs no more, "
+                                 "and each drawing costs the worker time; 0: every frame)"),
     "publish_points": (True, "publish ~/points, the predicted cloud (only built while subscribed)"),
 }.items()}
 
@@ -153,4 +155,6 @@ DASHBOARD_PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
     "estimator_timeout_s": (3.0, "no diagnostics from the estimator for this long (s): the page's banner says it "
                                  "is gone"),
     "image_timeout_s": (2.0, "no live image for this long (s): the live view says so"),
+    "nice": (5, "the dashboard process lowers its CPU priority by this much (os.nice) so that on a busy machine the "
+                "estimator comes first (0: not)"),
 }.items()}

@@ -94,4 +94,5 @@ armpose_estimator:
     # fragmented UDP). The pipeline status reports incompatible QoS and frames lost in transport.
     image_reliability: reliable
     publish_debug_image: true           # ~/debug_image, drawn only while someone subscribes
+    debug_image_max_hz: 10.0            # ... and at most this often (0: every frame)
     publish_points: true                # ~/points, built only while someone subscribes

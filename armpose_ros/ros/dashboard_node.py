@@ -42,6 +42,8 @@ class DashboardNode(Node):
                                                                                 read_only=True)).value
              for name, d in DASHBOARD_PARAMETERS.items()}
         self.params = p
+        if int(p["nice"]) > 0:
+            os.nice(int(p["nice"]))  # the estimator first: this process only serves a page
         token = str(p["token"]) or os.environ.get(TOKEN_ENV, "")
         self.state = DashboardState(str(p["estimator_name"]), history_s=float(p["history_s"]),
                                     alarm_log_size=int(p["alarm_log_size"]),

@@ -149,6 +149,7 @@ class EstimatorNode(Node):
         self._last_processed_stamp: float | None = None
         self._last_published_state = None
         self._last_diag_time = -math.inf
+        self._last_debug = -math.inf  # the last ~/debug_image drawn (time.monotonic())
         self.setup_error = ""
         self.estimator = None
         self.monitor: FaultMonitor | None = None
@@ -508,7 +509,7 @@ class EstimatorNode(Node):
                                     seeded=None if seeded is None else seeded.discrepancy)
                 self._dirty |= [(r.level, r.step_event) for r in self.monitor.reports()] != before
                 self._last_processed_stamp = stamp
-        if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0:
+        if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0 and self._debug_due():
             t2 = time.perf_counter()
             self._publish_debug(msg, rgb, est, enc)
             t_pub += time.perf_counter() - t2
@@ -577,6 +578,16 @@ class EstimatorNode(Node):
         pc.is_dense = bool(np.isfinite(P).all())
         pc.data = byte_array(data)
         self._points_pub.publish(pc)
+
+    def _debug_due(self) -> bool:
+        """Whether ~/debug_image is to be drawn for this frame (at most debug_image_max_hz)."""
+        hz = float(self.params["debug_image_max_hz"])
+        now = time.monotonic()
+        with self._lock:  # two workers when pipelined
+            if hz > 0 and now - self._last_debug < 1.0 / hz:
+                return False
+            self._last_debug = now
+        return True
 
     def _publish_debug(self, img: Image, rgb, est, enc) -> None:
         from ..overlay import draw_overlay
