@@ -318,3 +318,34 @@ def test_the_node_module_runs_from_the_source_tree_and_exits_on_sigint(ros_env):
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0 and "Traceback" not in out, out
+
+
+def test_colcon_installs_the_dashboard_executable_and_its_assets(colcon_install, ros_env):
+    prefix = colcon_install / "armpose_ros"
+    exe = prefix / "lib" / "armpose_ros" / "dashboard"  # where `ros2 run armpose_ros dashboard` looks
+    assert exe.is_file() and os.access(exe, os.X_OK)
+    site = next((prefix / "lib").glob("python3*/site-packages"))
+    static = site / "armpose_ros" / "dashboard" / "static"
+    for rel in ("index.html", "dashboard.js", "dashboard.css", "vendor/uplot/uPlot.iife.min.js",
+                "vendor/uplot/uPlot.min.css", "vendor/uplot/LICENSE", "vendor/uplot/VERSION"):
+        assert (static / rel).read_bytes() == (STATIC / rel).read_bytes(), rel
+    env = dict(os.environ, **ros_env, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(prefix))
+    env.pop("ARMPOSE_DASHBOARD_TOKEN", None)
+    r = subprocess.run([str(exe), "--ros-args", "-p", "host:=0.0.0.0"], env=env, capture_output=True, text=True,
+                       timeout=60)  # the installed executable runs (and refuses this address without a token)
+    assert r.returncode == 2 and "refusing to serve the dashboard on 0.0.0.0" in r.stderr, r.stdout + r.stderr
+
+
+def test_the_dashboard_docs_list_every_parameter_with_its_default():
+    import json
+    import re
+
+    from armpose_ros.params import DASHBOARD_PARAMETERS
+
+    text = (ROOT / "docs" / "dashboard.md").read_text()
+    rows = dict(re.findall(r"^\| `(\w+)` \| `([^`]*)` \|", text, re.M))
+    assert set(rows) == set(DASHBOARD_PARAMETERS)
+    for name, p in DASHBOARD_PARAMETERS.items():
+        d = p.default
+        assert rows[name] == (d or '""') if isinstance(d, str) else json.loads(rows[name]) == d, name
+        assert len(p.description) > 10, name

@@ -185,6 +185,11 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="render processes")
     ap.add_argument("--rebuild", action="store_true", help="render the demo bag again")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS domain (default: a random private one)")
+    ap.add_argument("--dashboard", action="store_true",
+                    help="also serve the operator's web page (docs/dashboard.md) while the bag plays")
+    ap.add_argument("--dashboard-port", type=int, default=8080, help="its port (on 127.0.0.1)")
+    ap.add_argument("--dashboard-wait", type=float, default=10.0,
+                    help="seconds between printing the page's address and starting the replay")
     a = ap.parse_args(argv)
     t_start = time.time()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -206,19 +211,31 @@ def main(argv=None) -> int:
     print(f"demo: estimator {'model ' + str(model) if a.estimator == 'model' else 'oracle (test double)'}; "
           f"ROS domain {domain}; replaying {bag} ({gt['duration']:.0f} s)", flush=True)
     table = None
+    dashboard = None
     try:
+        if a.dashboard:
+            from offline.bags.dashboard_child import DashboardChild
+
+            dashboard = DashboardChild(port=a.dashboard_port, domain_id=domain)
         with Session(bag, rec, estimator=a.estimator, model_path=model if a.estimator == "model" else None,
-                     domain_id=domain, params={"diagnostics_period_s": 0.5}) as s:
+                     domain_id=domain, params={"diagnostics_period_s": 0.5, "publish_debug_image": a.dashboard}) as s:
+            if dashboard is not None:
+                print(f"demo: the dashboard is at {dashboard.url} (open it now: the replay starts in "
+                      f"{a.dashboard_wait:.0f} s; it is served until the bag ends)", flush=True)
+                time.sleep(a.dashboard_wait)
             table = LiveTable(gt, s.replayer.bag_now_ns)
             s.on_diagnostics = table.on_diagnostics
             table.start()
             res = s.play(settle_s=1.5)
             table.stop()
-    except SessionError as e:
+    except (SessionError, RuntimeError) as e:
         if table is not None:
             table.stop()
         print(f"demo: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        if dashboard is not None:
+            dashboard.close()
     nc = res.node_counts
     print(f"\ndemo: replayed {res.published.get(gt['topics']['image'], 0)} images in {res.wall_s:.1f} s; the node "
           f"processed {nc.get('processed', '?')}, dropped {nc.get('dropped', '?')} while busy")

@@ -51,6 +51,7 @@ function showJoints(joints, gone) {
     const display = gone ? "STALE" : j.display;
     tr.className = `row-${display}`;
     tr.dataset.level = display;
+    tr.dataset.stamp = j.image_stamp_s === null ? "" : String(j.image_stamp_s);  // which image the row is of
     setCell(tr, "joint", j.joint);
     const lv = tr.querySelector('td[data-field="level"]');
     lv.replaceChildren(el("span", { class: `level level-${display}` }, LABEL[display] || display));
