@@ -10,6 +10,7 @@ images, read from the run folder's ``log.csv`` files and the model's metadata).
         --name c1 --commit abc1234                                  # 500 fresh renders
     python -m offline.learn.campaign record ... --name c2 --run runs/c2 --resume-of c1   # cumulative over c1
     python -m offline.learn.campaign plot                            # reports/campaign.png from the csv
+    python -m offline.learn.campaign ship-check --name c2           # better than the shipped model everywhere?
 """
 from __future__ import annotations
 
@@ -287,6 +288,44 @@ def record(model: Path, run: Path, name: str, commit: str = "", images: int = 50
     return row
 
 
+# ---------------------------------------------------------------- the ship rule
+
+SHIPPED = SOURCE_ROOT / "models" / "kr6r900sixx.onnx"
+DEFAULT_REFERENCE = SOURCE_ROOT / "reports" / "campaign_shipped.json"
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def shipped_accuracy(model: Path = SHIPPED, images: int = 500, seed: int = CAMPAIGN_SEED_BASE,
+                     cache: Path = DEFAULT_REFERENCE, progress: bool = True) -> dict:
+    """The shipped model's errors on the campaign's set (the bar a candidate must clear), measured once per model
+    file (its digest) and set, kept in ``cache``."""
+    key = {"model": Path(model).name, "sha256_16": _digest(model), "eval_seed": seed, "eval_images": images}
+    if cache.is_file():
+        d = json.loads(cache.read_text())
+        if {k: d.get(k) for k in key} == key:
+            return d["errors"]
+    errors = accuracy(model, images, seed, progress)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps({**key, "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d"),
+                                 "errors": errors}, indent=1) + "\n")
+    return errors
+
+
+def ship_check(row: dict, shipped: dict) -> dict:
+    """The ship rule's first half, on the held-out set: better than the shipped model on every joint (MAE, wrist
+    twin resolved).  The second half (the monitor re-tuned on healthy bags, the long fault benchmark passing
+    again) runs on the candidate once this holds."""
+    joints = {j: {"candidate": float(row[f"mae_tw_{j}"]), "shipped": float(shipped[f"mae_tw_{j}"])}
+              for j in JOINTS}
+    for v in joints.values():
+        v["better"] = v["candidate"] < v["shipped"]
+    return {"name": row["name"], "better_on_every_joint": all(v["better"] for v in joints.values()),
+            "joints": joints}
+
+
 # ---------------------------------------------------------------- the plot
 
 
@@ -347,7 +386,11 @@ def main(argv=None):
                    help="this run's training CPU hours as measured (default: each stage's wall clock x its threads, "
                         "an upper bound on a shared machine)")
     r.add_argument("--no-progress", action="store_true")
-    for s in (r, sub.add_parser("plot", help="draw the plot from the csv")):
+    c = sub.add_parser("ship-check", help="is a row's model better than the shipped one on every joint?")
+    c.add_argument("--name", required=True, help="the candidate's row")
+    c.add_argument("--shipped", type=Path, default=SHIPPED, help="the shipped model (its errors are cached)")
+    c.add_argument("--no-progress", action="store_true")
+    for s in (r, c, sub.add_parser("plot", help="draw the plot from the csv")):
         s.add_argument("--csv", type=Path, default=DEFAULT_CSV)
         s.add_argument("--png", type=Path, default=DEFAULT_PNG)
     a = p.parse_args(argv)
@@ -357,6 +400,20 @@ def main(argv=None):
                          progress=not a.no_progress, cpu_hours=a.cpu_hours)
             print(", ".join(f"{k}={_cell(row[k])}" for k in ("name", "cpu_hours", "images_seen", "distinct_images",
                                                               "val_mm", *(f"mae_tw_{j}" for j in JOINTS))))
+        elif a.cmd == "ship-check":
+            rows = {r["name"]: r for r in read_rows(a.csv)}
+            if a.name not in rows:
+                raise CampaignError(f"--name {a.name}: no such row in {a.csv} (rows: {sorted(rows)})")
+            row = rows[a.name]
+            v = ship_check(row, shipped_accuracy(a.shipped, int(row["eval_images"]), int(row["eval_seed"]),
+                                                 progress=not a.no_progress))
+            for j, x in v["joints"].items():
+                print(f"{j}: {x['candidate']:.2f} deg vs shipped {x['shipped']:.2f} deg "
+                      f"({'better' if x['better'] else 'not better'})")
+            print(f"{a.name}: " + ("better than the shipped model on every joint: re-tune the monitor "
+                                   "(offline.bags.tune_monitor) and rerun the fault benchmark before shipping"
+                                   if v["better_on_every_joint"] else "not better on every joint: not shipped"))
+            raise SystemExit(0 if v["better_on_every_joint"] else 1)
         else:
             plot(a.csv, a.png)
     except CampaignError as e:

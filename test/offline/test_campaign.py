@@ -155,3 +155,22 @@ def test_a_csv_with_other_columns_is_refused(no_eval, tiny_model, tmp_path, caps
 def test_values_are_written_plainly():
     assert cp._cell(None) == "" and cp._cell(float("nan")) == "" and cp._cell(np.float64(1.23456789)) == "1.23457"
     assert cp._cell(12) == "12" and cp._cell("abc") == "abc"
+
+
+def test_ship_check_needs_every_joint_better_and_the_shipped_errors_are_measured_once(tmp_path, monkeypatch):
+    shipped = {f"mae_tw_j{j}": 10.0 for j in range(1, 7)}
+    row = {"name": "c9", **{f"mae_tw_j{j}": 9.0 for j in range(1, 7)}}
+    assert cp.ship_check(row, shipped)["better_on_every_joint"]
+    row["mae_tw_j6"] = 10.0  # equal is not better
+    v = cp.ship_check(row, shipped)
+    assert not v["better_on_every_joint"] and [j for j, x in v["joints"].items() if not x["better"]] == ["j6"]
+    calls = []
+    monkeypatch.setattr(cp, "accuracy", lambda *a, **k: calls.append(a) or shipped)
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"one model")
+    cache = tmp_path / "shipped.json"
+    assert cp.shipped_accuracy(model, 4, cache=cache) == shipped
+    assert cp.shipped_accuracy(model, 4, cache=cache) == shipped and len(calls) == 1  # cached
+    model.write_bytes(b"another model")  # a new shipped model is measured again
+    cp.shipped_accuracy(model, 4, cache=cache)
+    assert len(calls) == 2
