@@ -91,7 +91,10 @@ class Check(StrEnum):
     the joint status's ``check`` key), never the message's wording."""
 
     WARN_AND_ERROR = "warn_and_error"  # against both thresholds
-    ERROR_ONLY = "error_only"  # too vague for the WARN threshold: against the ERROR one only
+    WARN_ONLY = "warn_only"  # against the WARN threshold; the ERROR one is off (UNREACHABLE_DEG or more)
+    ERROR_ONLY = "error_only"  # too vague for the WARN threshold (or it is off): against the ERROR one only
+    THRESHOLDS_OFF = "thresholds_off"  # both thresholds at UNREACHABLE_DEG or more: the camera's absolute check of
+    # this joint cannot fail, so it is not made (the step and evidence checks may still watch the joint)
     LOW_CONFIDENCE = "low_confidence"  # too vague for either: cannot be checked now
     NO_ENCODER = "no_encoder"  # no encoder value at this image: not compared
     STALE = "stale"  # no estimate, no encoder data or no images for too long
@@ -110,9 +113,14 @@ class RaisedBy(StrEnum):
 LOW_CONFIDENCE = "cannot be checked now (low confidence)"
 WARN_UNCHECKED = "ERROR threshold only (too vague for WARN)"
 HELD = "level held until a check clears it"
+NOT_COMPARED = "not compared: no encoder value at this image"
+WITHIN = "within the absolute thresholds"  # after a step or evidence alarm: what the absolute check found
 JUMP_ONLY = "the camera does not confirm it yet"  # in the message of an alarm raised by the encoder's jump alone
 STEP_JUMP_HOLD_S = 1.5  # an alarm raised by the encoder's jump alone, the camera not confirming it, lasts this long
 STEP_OFF = 180.0  # a step threshold this large (or larger) is never exceeded: the joint's step check is off
+# an absolute threshold this large (or larger) is off: a wrapped discrepancy is at most 180 deg, and one near a half
+# turn is an image twin's (the wrist flip), so a check at 179 / 180 deg cannot fail and is not called one
+UNREACHABLE_DEG = 179.0
 COVERAGE_WINDOW_S = 10.0
 
 
@@ -221,12 +229,13 @@ class MonitorConfig:
 
     def checkable(self, confidence, threshold_deg) -> np.ndarray:
         """Whether an estimate of this confidence (P(|error| < tol)) can check this threshold: P(|error| < threshold)
-        >= min_confidence, for a Gaussian error (never for a threshold of 180 deg: it cannot be exceeded)."""
+        >= min_confidence, for a Gaussian error (never for a threshold of ``UNREACHABLE_DEG`` or more: it cannot be
+        exceeded, so checking it would only look like a check)."""
         c = np.clip(np.nan_to_num(np.asarray(confidence, dtype=float), nan=0.0), 0.0, 1.0)
         thr = np.asarray(threshold_deg, dtype=float)
         p = erf(thr / self.confidence_tolerance_deg * erfinv(c))
-        # a threshold of 180 deg or more can never be exceeded (a wrapped difference is at most 180): no check
-        return np.where(thr >= STEP_OFF, False, np.where(c >= 1.0, True, p >= self.min_confidence))
+        # a threshold of 179 deg or more can never be exceeded (a wrapped difference is at most 180): no check
+        return np.where(thr >= UNREACHABLE_DEG, False, np.where(c >= 1.0, True, p >= self.min_confidence))
 
 
 @dataclass(frozen=True)
@@ -237,7 +246,7 @@ class JointReport:
     level: Level
     message: str
     encoder: float = np.nan
-    estimate: float = np.nan
+    estimate: float = np.nan  # the image twin nearest the encoder, wrapped to [-pi, pi)
     discrepancy: float = np.nan  # |wrapped difference|
     confidence: float = np.nan
     warn: float = np.nan
@@ -536,7 +545,19 @@ class FaultMonitor:
         self.step_error = np.radians(np.asarray(config.step_error_deg or off, dtype=float))
         self.evidence_warn = np.radians(np.stack([np.asarray(config.evidence_short_warn_deg or off, dtype=float),
                                                   np.asarray(config.evidence_long_warn_deg or off, dtype=float)], 1))
+        # per joint: neither absolute threshold can be exceeded (the camera's absolute check of it cannot fail)
+        self.thresholds_off = np.asarray([w >= UNREACHABLE_DEG and e >= UNREACHABLE_DEG
+                                          for w, e in zip(config.warn_deg, config.error_deg, strict=True)])
         self.reset()
+
+    def other_checks(self, j: int) -> list[str]:
+        """The checks besides the absolute thresholds that can raise joint ``j``: 'step', 'evidence'."""
+        out = []
+        if self.config.step_warn_deg is not None and self.step_warn[j] < np.radians(STEP_OFF):
+            out.append("step")
+        if (self.evidence_warn[j] < np.radians(STEP_OFF)).any():
+            out.append("evidence")
+        return out
 
     def reset(self) -> None:
         """Forget all state (e.g. when time jumps back)."""
@@ -583,7 +604,7 @@ class FaultMonitor:
         checked_warn, checked_error = np.zeros(n, bool), np.zeros(n, bool)
         for j, name in enumerate(cfg.joint_names):
             st = self._joints[j]
-            common = dict(encoder=enc[j], estimate=est[j], confidence=conf[j], warn=self.warn[j], error=self.error[j])
+            common = dict(encoder=enc[j], estimate=float(wrap_angle(est[j])), confidence=conf[j], warn=self.warn[j], error=self.error[j])
             check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
             lvl, why = st.judge(t, d[j], check_warn, check_error, bool(np.isfinite(enc[j])), self._start,
                                 self.warn[j], self.error[j], cfg)
@@ -593,7 +614,18 @@ class FaultMonitor:
             ev_lvl = st.evidence.add(t, sd[j], self._start, tuple(self.evidence_warn[j]), cfg)
             common.update(step=st.step.value, step_level=step_lvl, step_event=st.step.event, seeded=sd[j],
                           evidence=st.evidence.value, evidence_window=st.evidence.window, evidence_level=ev_lvl)
-            if why == "unchecked":
+            has_enc = bool(np.isfinite(enc[j]))
+            if why == "unchecked" and self.thresholds_off[j] and has_enc:
+                # a check that cannot fail is no check: say so, and which checks do watch the joint
+                others = self.other_checks(j)
+                lvl = lvl if others else Level.STALE
+                msg = (f"not checked by the camera at {np.degrees(d[j]):.1f} deg: its thresholds (WARN "
+                       f"{cfg.warn_deg[j]:g}, ERROR {cfg.error_deg[j]:g} deg) cannot be exceeded; "
+                       + (f"watched by the {' and '.join(others)} check{'s' if len(others) > 1 else ''} only"
+                          if others else "no other check of this joint is on"))
+                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, check=Check.THRESHOLDS_OFF,
+                                  **common)
+            elif why == "unchecked" and (has_enc or not self.thresholds_off[j]):
                 msg = LOW_CONFIDENCE if lvl == Level.OK else f"{_message(lvl)}; {LOW_CONFIDENCE}: {HELD}"
                 rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=False, check=Check.LOW_CONFIDENCE,
                                   held=lvl != Level.OK, **common)
@@ -601,21 +633,28 @@ class FaultMonitor:
                 last = st.last_checked if st.last_checked is not None else self._start
                 rep = JointReport(name, lvl, f"no encoder value for {t - last:.1f} s (not compared)", checked=False,
                                   check=Check.STALE, **common)
-            elif why == "no_encoder":
-                rep = JointReport(name, lvl, _message(lvl) + "; no encoder value at this image (not compared)",
-                                  checked=False, check=Check.NO_ENCODER, **common)
+            elif why in ("no_encoder", "unchecked"):
+                msg = NOT_COMPARED if lvl == Level.OK else f"{_message(lvl)}; {HELD}: {NOT_COMPARED}"
+                rep = JointReport(name, lvl, msg, checked=False, check=Check.NO_ENCODER, held=lvl != Level.OK,
+                                  **common)
             else:
+                check = Check.WARN_AND_ERROR if check_warn and check_error else \
+                    Check.WARN_ONLY if check_warn else Check.ERROR_ONLY
                 msg = _message(lvl) if check_warn else _message(lvl) + f"; {WARN_UNCHECKED}"
-                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True,
-                                  check=Check.WARN_AND_ERROR if check_warn else Check.ERROR_ONLY, **common)
-                checked_warn[j], checked_error[j] = check_warn, True
+                rep = JointReport(name, lvl, msg, discrepancy=d[j], checked=True, check=check, **common)
+                checked_warn[j], checked_error[j] = check_warn, check_error
             if rep.level in (Level.WARN, Level.ERROR):
                 rep = replace(rep, raised_by=RaisedBy.CAMERA)
+            # a message that leads with the step or evidence check's alarm does not go on to say that the encoder
+            # agrees with the camera: the absolute thresholds were not exceeded, which is all that part means
+            tail = rep.message
+            if tail.startswith(_message(Level.OK)):
+                tail = f"{WITHIN} ({np.degrees(d[j]):.1f} deg)" + tail[len(_message(Level.OK)):]
             if combined(rep.level, step_lvl) != rep.level:  # the step check decides the level
-                rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + rep.message,
+                rep = replace(rep, level=step_lvl, message=_step_message(step_lvl, st.step) + "; " + tail,
                               raised_by=RaisedBy.ENCODER_JUMP if st.step.alone else RaisedBy.STEP)
             if combined(rep.level, ev_lvl) != rep.level:  # the evidence over time decides the level
-                rep = replace(rep, level=ev_lvl, message=_evidence_message(ev_lvl, st.evidence) + "; " + rep.message,
+                rep = replace(rep, level=ev_lvl, message=_evidence_message(ev_lvl, st.evidence) + "; " + tail,
                               raised_by=RaisedBy.EVIDENCE)
             st.report = rep
             out.append(rep)

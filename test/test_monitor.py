@@ -694,3 +694,73 @@ def test_the_evidence_windows_are_checked():
     with pytest.raises(ValueError, match="evidence windows"):
         MonitorConfig(J, WARN, ERROR, evidence_short_warn_deg=(5.0,) * 6, evidence_long_warn_deg=(3.0,) * 6,
                       evidence_short_s=20.0, evidence_long_s=10.0)
+
+
+# --- what the messages say: no OK wording where nothing was compared or the level says otherwise
+
+def test_a_joint_whose_thresholds_cannot_be_exceeded_is_not_called_in_agreement():
+    """WARN 179 / ERROR 180 deg cannot be exceeded by a wrapped discrepancy: at 114 deg the joint is not 'agreeing',
+    it is not checked by the camera's thresholds; with the step check on it is OK (that check can fail), with every
+    check off it is STALE."""
+    from armpose_ros.monitor import Check
+
+    w, e = list(STEP["warn_deg"]), list(STEP["error_deg"])
+    w[3], e[3] = 179.0, 180.0
+    est = lambda t: motion(t) + np.radians([0, 0, 0, 114.0, 0, 0])  # noqa: E731
+    for kw, level, says in ((dict(warn_deg=tuple(w), error_deg=tuple(e)), Level.OK, "watched by the step check"),
+                            (dict(warn_deg=tuple(w), error_deg=tuple(e), step_warn_deg=None, step_error_deg=None),
+                             Level.STALE, "no other check of this joint is on")):
+        mon = step_monitor(**kw)
+        run(mon, 1.0, motion, estimate=est)
+        r = mon.reports()[3]
+        assert r.level == level and r.check == Check.THRESHOLDS_OFF and not r.checked, r
+        assert "agrees" not in r.message and "not checked by the camera at 114.0 deg" in r.message, r.message
+        assert says in r.message and "WARN 179, ERROR 180 deg" in r.message
+        assert mon.reports()[0].check == Check.WARN_AND_ERROR  # the others are compared as before
+        assert np.isnan(mon.coverage()[0][3]) or mon.coverage()[0][3] == 0.0
+
+
+def test_an_error_threshold_that_cannot_be_exceeded_leaves_a_warn_only_check():
+    from armpose_ros.monitor import Check
+
+    mon = FaultMonitor(MonitorConfig(J, WARN[:5] + (100.0,), ERROR[:5] + (179.5,)))
+    r = mon.update(0.0, motion(0), np.ones(6), motion(0))[5]
+    assert r.check == Check.WARN_ONLY and r.checked
+
+
+def test_during_an_encoder_dropout_no_joint_says_it_agrees():
+    mon = monitor()
+    run(mon, 1.0, motion)
+    nan = np.full(6, np.nan)
+    reps = mon.update(1.0, motion(1.0), np.ones(6), nan)
+    assert all(r.level == Level.OK and r.message == "not compared: no encoder value at this image" for r in reps)
+    assert all("agrees" not in r.message for r in reps)
+
+
+def test_a_step_error_does_not_end_by_saying_the_encoder_agrees():
+    mon = step_monitor()
+
+    def enc(t):
+        q = motion(t)
+        if t >= 4.0:
+            q[1] -= np.radians(9.0)  # a step ERROR (8 deg), below the absolute WARN (10 deg)
+        return q
+
+    run(mon, 4.6, enc)
+    r = mon.reports()[1]
+    assert r.level == Level.ERROR and r.raised_by == RaisedBy.STEP, r.message
+    assert "encoder jumped -9.0 deg and the camera did not follow" in r.message
+    assert "encoder agrees" not in r.message and "within the absolute thresholds (9.0 deg)" in r.message, r.message
+
+
+def test_the_reported_estimate_is_wrapped():
+    """Joint 6 read as 350 deg and as -10 deg is the same pose: it is reported one way, in [-180, 180)."""
+    mon = monitor()
+    q = motion(0.0)
+    for a6 in (350.0, -10.0, 710.0):
+        est = q.copy()
+        est[5] = np.radians(a6)
+        enc = q.copy()
+        enc[5] = np.radians(-10.0)
+        r = mon.update(0.0, est, np.ones(6), enc)[5]
+        assert np.degrees(r.estimate) == pytest.approx(-10.0) and np.degrees(r.discrepancy) == pytest.approx(0, abs=1e-9)

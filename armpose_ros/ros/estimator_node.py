@@ -40,6 +40,7 @@ from ..dds import use_package_dds_profile
 from ..estimator import Estimator, ModelError
 from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
+from ..kinematics import wrap_angle
 from ..monitor import (
     COVERAGE_WINDOW_S,
     Check,
@@ -559,7 +560,7 @@ class EstimatorNode(Node):
         js = JointState()
         js.header.stamp = img.header.stamp
         js.name = list(self.joint_names)
-        js.position = [float(v) for v in est.q]
+        js.position = [float(v) for v in wrap_angle(np.asarray(est.q, dtype=float))]  # [-pi, pi): one pose, one value
         self._joint_pub.publish(js)
 
     def _publish_points(self, img: Image, est) -> None:

@@ -250,7 +250,8 @@ def _checked(ds: DiagSeries) -> tuple[np.ndarray, np.ndarray]:
         every = np.ones(ds.level.shape, bool)
         return every, every.copy()
     c = np.asarray(ds.check).astype(str)
-    return c == Check.WARN_AND_ERROR.value, np.isin(c, (Check.WARN_AND_ERROR.value, Check.ERROR_ONLY.value))
+    return (np.isin(c, (Check.WARN_AND_ERROR.value, Check.WARN_ONLY.value)),
+            np.isin(c, (Check.WARN_AND_ERROR.value, Check.ERROR_ONLY.value)))
 
 
 def _jump_only(ds: DiagSeries, k: int, j: int) -> bool:
@@ -695,10 +696,11 @@ def plot_bag(sc: BagScore, gt: dict, ds: DiagSeries, truth, enc, est, out_dir: P
         for o in gt["occlusions"]:
             if j + 1 in o["joints"]:
                 ax.axvspan(o["start"], o["end"], ymin=0, ymax=0.06, color="#9040c0", alpha=0.8, lw=0)
-        ax.plot(tt, np.degrees(qt[:, j]), color="k", lw=1.2, label="truth")
-        ax.plot(*_with_gaps(te, np.degrees(qe[:, j])), color="#1f6fd0", lw=0.9, label="encoder")
+        # all three wrapped to [-180, 180) deg, as the node publishes them: one pose, one value
+        ax.plot(tt, np.degrees(_wrap(qt[:, j])), color="k", lw=1.2, label="truth")
+        ax.plot(*_with_gaps(te, np.degrees(_wrap(qe[:, j]))), color="#1f6fd0", lw=0.9, label="encoder")
         if len(ts_):
-            ax.plot(ts_, np.degrees(qs[:, j]), ".", color="#f08020", ms=2.0, label="estimate")
+            ax.plot(ts_, np.degrees(_wrap(qs[:, j])), ".", color="#f08020", ms=2.0, label="estimate")
         ax.set_ylabel(f"{JOINTS[j]} (deg)", fontsize=8)
         ax.set_xlim(0, sc.duration)
         ax.tick_params(labelsize=7)
