@@ -56,6 +56,9 @@ def decode_image(encoding: str, width: int, height: int, step: int, is_bigendian
     if buf.size < step * height:
         raise ImageDecodeError("short_data", f"image data has {buf.size} bytes, but step x height = "
                                              f"{step} x {height} = {step * height} are needed")
+    if buf.size > step * height:  # fields that do not describe the data: trust neither
+        raise ImageDecodeError("long_data", f"image data has {buf.size} bytes, but step x height = "
+                                            f"{step} x {height} = {step * height}: the fields do not describe it")
     # rows of `step` bytes; a view, no copy
     rows = np.lib.stride_tricks.as_strided(buf, shape=(height, width, ch), strides=(step, ch, 1), writeable=False)
     if enc == "rgb8":

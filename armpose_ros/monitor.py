@@ -604,7 +604,8 @@ class FaultMonitor:
         checked_warn, checked_error = np.zeros(n, bool), np.zeros(n, bool)
         for j, name in enumerate(cfg.joint_names):
             st = self._joints[j]
-            common = dict(encoder=enc[j], estimate=float(wrap_angle(est[j])), confidence=conf[j], warn=self.warn[j], error=self.error[j])
+            common = dict(encoder=enc[j], estimate=float(wrap_angle(est[j])), confidence=conf[j], warn=self.warn[j],
+                          error=self.error[j])
             check_warn, check_error = (bool(np.isfinite(est[j]) and x) for x in (warn_ok[j], error_ok[j]))
             lvl, why = st.judge(t, d[j], check_warn, check_error, bool(np.isfinite(enc[j])), self._start,
                                 self.warn[j], self.error[j], cfg)

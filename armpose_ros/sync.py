@@ -27,6 +27,19 @@ import numpy as np
 
 from .kinematics import wrap_angle
 
+
+class Reason(str):
+    """A problem's message that carries its kind (``.reason``, a tag of :data:`armpose_ros.inputs.REJECTIONS`);
+    compares and prints as the message."""
+
+    reason: str
+
+    def __new__(cls, reason: str, message: str):
+        s = super().__new__(cls, message)
+        s.reason = reason
+        return s
+
+
 JUMP_HISTORY = 3  # increments whose median velocity predicts the next one
 JUMP_MAX_GAP_S = 0.1  # no prediction across a longer gap between samples (a dropout's return is no jump)
 
@@ -144,18 +157,27 @@ class EncoderBuffer:
         stamp = float(stamp)
         if stamp == 0.0:
             self.rejected += 1
-            return ["joint_states header.stamp is zero (not set by the publisher); message ignored"]
+            return [Reason("zero_stamp",
+                           "joint_states header.stamp is zero (not set by the publisher); message ignored")]
         if not np.isfinite(stamp):
             self.rejected += 1
-            return [f"joint_states header.stamp is {stamp}; message ignored"]
+            return [Reason("nonfinite_stamp", f"joint_states header.stamp is {stamp}; message ignored")]
         if len(positions) != len(names):
             self.rejected += 1
-            return [f"joint_states has {len(positions)} positions for {len(names)} names; message ignored"]
+            return [Reason("length_mismatch",
+                           f"joint_states has {len(positions)} positions for {len(names)} names; message ignored")]
         q = np.full(self.dof, np.nan)
         counts = Counter(names)
+        if names and not any(n in self.index for n in counts):
+            self.rejected += 1
+            shown = ", ".join(names[:8]) + (", ..." if len(names) > 8 else "")
+            return [Reason("unknown_names", f"joint_states names ({shown}) include none of encoder_joint_names "
+                                            f"({', '.join(self.encoder_names)}); message ignored: set the "
+                                            "encoder_joint_names parameter to the publisher's names")]
         dup = sorted(n for n, c in counts.items() if c > 1 and n in self.index)
         if dup:
-            problems.append(f"duplicate joint name(s) in joint_states: {', '.join(dup)} (ignored)")
+            problems.append(Reason("duplicate_names",
+                                   f"duplicate joint name(s) in joint_states: {', '.join(dup)} (ignored)"))
         bad = []
         for n, p in zip(names, positions, strict=True):
             i = self.index.get(n)
@@ -167,27 +189,32 @@ class EncoderBuffer:
             else:
                 bad.append(f"{self.joint_names[i]}={p}")
         if bad:
-            problems.append(f"non-finite joint_states position(s): {', '.join(bad)} (ignored)")
+            problems.append(Reason("nonfinite_position",
+                                   f"non-finite joint_states position(s): {', '.join(bad)} (ignored)"))
         absent = [self.joint_names[i] for i, n in enumerate(self.encoder_names) if n not in counts]
         # a joint may come from another publisher: missing is a problem only when no message gave it
         # a value within missing_after_s (stamp time)
         absent = [a for a in absent if stamp - self._last_valid_t[self.joint_names.index(a)] > self.missing_after_s]
         if absent:
-            problems.append(f"joint_states lacks joint(s) {', '.join(absent)}"
-                            + ("" if self.encoder_names == self.joint_names else
-                               f" (expected names {', '.join(self.encoder_names)})"))
+            wanted = [self.encoder_names[self.joint_names.index(a)] for a in absent]
+            extra = [n for n in counts if n not in self.index]
+            problems.append(Reason("missing_joints", f"joint_states lacks joint(s) {', '.join(absent)}"
+                                   + ("" if wanted == absent else f" (named {', '.join(wanted)} there)")
+                                   + (f"; it has {', '.join(extra)}: are these them? (parameter encoder_joint_names)"
+                                      if extra else "")))
         if not np.isfinite(q).any():
             self.rejected += 1
-            return problems or ["joint_states has no usable position"]
+            return problems or [Reason("nonfinite_position", "joint_states has no usable position")]
         if self._t and stamp < self._t[-1]:
             back = self._t[-1] - stamp
             if back > self.jump_reset_s:
-                problems.append(f"joint_states stamp jumped back by {back:.3f} s (clock reset?); "
-                                "encoder buffer cleared")
+                problems.append(Reason("clock_reset", f"joint_states stamp jumped back by {back:.3f} s (clock "
+                                                      "reset?); encoder buffer cleared"))
                 self.clear()
             else:
                 self.rejected += 1
-                problems.append(f"joint_states stamp went backwards by {back * 1e3:.1f} ms; message ignored")
+                problems.append(Reason("stamp_backwards",
+                                       f"joint_states stamp went backwards by {back * 1e3:.1f} ms; message ignored"))
                 return problems
         if self._t and stamp == self._t[-1]:
             merged = self._q[-1].copy()

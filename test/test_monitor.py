@@ -763,4 +763,5 @@ def test_the_reported_estimate_is_wrapped():
         enc = q.copy()
         enc[5] = np.radians(-10.0)
         r = mon.update(0.0, est, np.ones(6), enc)[5]
-        assert np.degrees(r.estimate) == pytest.approx(-10.0) and np.degrees(r.discrepancy) == pytest.approx(0, abs=1e-9)
+        assert np.degrees(r.estimate) == pytest.approx(-10.0)
+        assert np.degrees(r.discrepancy) == pytest.approx(0, abs=1e-9)

@@ -40,6 +40,7 @@ from ..dds import use_package_dds_profile
 from ..estimator import Estimator, ModelError
 from ..fitting import DEFAULT_ANGLE_TOLERANCE
 from ..image_decode import ImageDecodeError, byte_array, decode_msg
+from ..inputs import InputLog, joint_stale, pipeline_state
 from ..kinematics import wrap_angle
 from ..monitor import (
     COVERAGE_WINDOW_S,
@@ -111,13 +112,6 @@ def confidence_tolerance_deg(estimator) -> float:
     return float(np.degrees(np.max(tol)))
 
 
-@dataclass
-class _Problem:
-    since: float
-    message: str
-    count: int = 1
-
-
 class EstimatorNode(Node):
     """The estimator node.  ``estimator`` (optional): any object with ``estimate(image_rgb, stamp)``
     returning an :class:`~armpose_ros.estimator.Estimate`, and ``robot``, ``camera``,
@@ -130,7 +124,7 @@ class EstimatorNode(Node):
         self._wake = threading.Condition(self._lock)
         self._encoder_arrived = threading.Condition(self._lock)
         self._frame_hook = frame_hook
-        self._problems: dict[str, dict[str, _Problem]] = {}
+        self.inputs = InputLog()  # every kind of bad input: its newest reason and a count (armpose_ros.inputs)
         self._last_log: dict[str, float] = {}
         self._pending = None  # the newest image not taken yet: (msg, arrival)
         self._pending_second = None  # pipelined: the newest first stage not finished yet
@@ -146,6 +140,7 @@ class EstimatorNode(Node):
         self._stage = {s: Window() for s in STAGES}
         self._latency = Window()
         self._last_image_arrival: float | None = None
+        self._last_usable_image_arrival: float | None = None  # of the last image that could be decoded
         self._last_image_stamp: float | None = None
         self._last_processed_stamp: float | None = None
         self._last_published_state = None
@@ -158,6 +153,7 @@ class EstimatorNode(Node):
 
         p = self._declare_all()
         self.params = p
+        self.inputs.hold_s = float(p["input_problem_hold_s"])
         self.joint_names = list(p["joint_names"])
         self.model_path = ""
         self.model_name = ""
@@ -170,7 +166,7 @@ class EstimatorNode(Node):
             else ReliabilityPolicy.RELIABLE
         if str(p["image_reliability"]).lower() not in ("reliable", "best_effort"):
             self._problem("parameters", f"image_reliability '{p['image_reliability']}' is not reliable or "
-                                        "best_effort; using reliable")
+                                        "best_effort; using reliable", "invalid")
         image_qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=rel)
         self._image_sub = self.create_subscription(
             Image, "image", self._on_image, image_qos,
@@ -185,7 +181,7 @@ class EstimatorNode(Node):
         self._points_pub = self.create_publisher(PointCloud2, "~/points", 1) if p["publish_points"] else None
         period = float(p["diagnostics_period_s"])
         if not period > 0:
-            self._problem("parameters", f"diagnostics_period_s must be > 0, got {period}; using 1.0")
+            self._problem("parameters", f"diagnostics_period_s must be > 0, got {period}; using 1.0", "invalid")
             period = 1.0
         self._diag_period = period
         self._timer = self.create_timer(min(0.1, period), self._on_timer)
@@ -213,7 +209,8 @@ class EstimatorNode(Node):
         unknown = sorted(n for n in given if not n.startswith("qos_overrides."))
         if unknown:
             self._problem("parameters", f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
-                                        "ignored: this node does not declare it (ros2 param list shows those it does)")
+                                        "ignored: this node does not declare it (ros2 param list shows those it does)",
+                          "unknown")
         return out
 
     def _declare(self, name, default, description):
@@ -244,7 +241,7 @@ class EstimatorNode(Node):
         mode = str(p["scheduling"]).lower()
         if mode not in SCHEDULING_MODES:
             self._problem("parameters", f"scheduling '{p['scheduling']}' is not one of {', '.join(SCHEDULING_MODES)}; "
-                                        "using auto")
+                                        "using auto", "invalid")
             return "auto"
         return mode
 
@@ -291,26 +288,18 @@ class EstimatorNode(Node):
         return self.estimator is not None and not self.setup_error
 
     # --- problems (input faults that must be reported, never raised) ----------------------
-    def _problem(self, kind: str, message: str) -> None:
-        """Record an input problem of ``kind``; the last few distinct messages of each kind are kept."""
+    def _problem(self, kind: str, message: str, reason: str | None = None) -> None:
+        """Record an input problem on ``kind`` (a topic, or 'parameters', 'estimate', ...) of ``reason`` (a tag of
+        armpose_ros.inputs.REJECTIONS; a :class:`~armpose_ros.sync.Reason` message carries its own)."""
+        reason = reason or getattr(message, "reason", None) or "other"
+        message = str(message)
         now = time.monotonic()
         with self._lock:
-            msgs = self._problems.setdefault(kind, {})
-            pr = msgs.pop(message, None)
-            msgs[message] = _Problem(now, message, 1 if pr is None else pr.count + 1)
+            self.inputs.add(kind, reason, message, now)
             self._dirty = True
-            while len(msgs) > 3:
-                msgs.pop(next(iter(msgs)))
-        if now - self._last_log.get(kind, -math.inf) > 5.0:
-            self._last_log[kind] = now
+        if now - self._last_log.get((kind, reason), -math.inf) > 5.0:
+            self._last_log[(kind, reason)] = now
             self.get_logger().warning(f"{kind}: {message}")
-
-    def _active_problems(self, now: float) -> list[tuple[str, _Problem]]:
-        """(kind, problem) of the problems seen within input_problem_hold_s, newest first."""
-        hold = float(self.params["input_problem_hold_s"])
-        items = [(k, v) for k, msgs in self._problems.items() for v in msgs.values()
-                 if k == "parameters" or now - v.since <= hold]
-        return sorted(items, key=lambda kv: -kv[1].since)
 
     # --- callbacks ----------------------------------------------------------------------
     def _on_image(self, msg: Image) -> None:
@@ -328,11 +317,12 @@ class EstimatorNode(Node):
     def _on_image_qos_incompatible(self, event) -> None:
         policy = qos_policy_name_from_kind(event.last_policy_kind)
         self._problem("image_qos", f"an image publisher has an incompatible QoS ({policy}); with a best-effort "
-                                   "camera set image_reliability: best_effort")
+                                   "camera set image_reliability: best_effort", "incompatible_qos")
 
     def _on_joint_qos_incompatible(self, event) -> None:
         policy = qos_policy_name_from_kind(event.last_policy_kind)
-        self._problem("joint_states_qos", f"a joint_states publisher has an incompatible QoS ({policy})")
+        self._problem("joint_states_qos", f"a joint_states publisher has an incompatible QoS ({policy})",
+                      "incompatible_qos")
 
     def _on_images_lost(self, event) -> None:
         with self._lock:
@@ -372,7 +362,7 @@ class EstimatorNode(Node):
             seconds = warm()
             self.get_logger().info(f"pose fit ready ({seconds:.1f} s to compile or load)")
         except Exception as e:  # the first frame will show what is wrong; the warm-up only saves it time
-            self._problem("processing", f"warm-up failed: {type(e).__name__}: {e}")
+            self._problem("processing", f"warm-up failed: {type(e).__name__}: {e}", "failed")
         finally:
             with self._lock:
                 self._warming = False
@@ -416,7 +406,7 @@ class EstimatorNode(Node):
             fn(*args)
         except Exception as e:  # never let one frame kill a worker
             self._count("failed")
-            self._problem("processing", f"frame failed: {type(e).__name__}: {e}")
+            self._problem("processing", f"frame failed: {type(e).__name__}: {e}", "failed")
             self.get_logger().debug(traceback.format_exc())
 
     def _count(self, what: str) -> None:
@@ -434,19 +424,21 @@ class EstimatorNode(Node):
             rgb = decode_msg(msg, expected_size=(self.camera.width, self.camera.height))
         except ImageDecodeError as e:
             self._count("images_rejected")
-            self._problem("image", f"image rejected: {e}")
+            self._problem("image", f"image rejected: {e}", e.reason)
             return
         t_decode = time.perf_counter() - t0
+        with self._lock:
+            self._last_usable_image_arrival = arrival
         stamp = stamp_to_sec(msg.header.stamp)
         comparable = True
         if stamp == 0.0:
             comparable = False
             self._count("not_compared")
-            self._problem("image_stamp", "image header.stamp is zero (not set by the camera driver): estimated, "
-                                         "not compared with the encoders")
+            self._problem("image", "image header.stamp is zero (not set by the camera driver): estimated, "
+                                   "not compared with the encoders", "zero_stamp")
         elif self._last_processed_stamp is not None and stamp < self._last_processed_stamp:
-            self._problem("image_stamp", f"image stamp went backwards by {self._last_processed_stamp - stamp:.3f} s "
-                                         "(clock reset or replay?): fault timers restarted")
+            self._problem("image", f"image stamp went backwards by {self._last_processed_stamp - stamp:.3f} s "
+                                   "(clock reset or replay?): fault timers restarted", "stamp_backwards")
         frame = _Frame(msg, arrival, rgb, stamp, comparable, t_decode, waited, pipelined)
         if not pipelined:
             self._finish(frame)
@@ -455,7 +447,7 @@ class EstimatorNode(Node):
             frame.first = self.estimator.first_stage(rgb)
         except ValueError as e:
             self._count("failed")
-            self._problem("estimate", f"estimation failed: {e}")
+            self._problem("estimate", f"estimation failed: {e}", "failed")
             return
         with self._wake_second:
             if self._pending_second is not None:  # not while _work waits for the slot to empty; kept as a guard
@@ -471,7 +463,7 @@ class EstimatorNode(Node):
                 else self.estimator.second_stage(frame.first, stamp)
         except ValueError as e:
             self._count("failed")
-            self._problem("estimate", f"estimation failed: {e}")
+            self._problem("estimate", f"estimation failed: {e}", "failed")
             return
         # the estimate does not depend on the encoders: publish it first
         t1 = time.perf_counter()
@@ -490,9 +482,9 @@ class EstimatorNode(Node):
                 else:
                     self.counts["not_compared"] += 1
                     if not self.buffer.is_stale(time.monotonic()):  # stale is reported as STALE
-                        self._problem("sync", f"image not compared: {look.reason}")
+                        self._problem("sync", f"image not compared: {look.reason}", "no_encoder_at_image")
                 if look.any and not look.all:
-                    self._problem("sync", f"some joints not compared: {look.reason}")
+                    self._problem("sync", f"some joints not compared: {look.reason}", "some_joints")
                 # the encoder's jumps since the last frame, on its full-rate stream (the step check)
                 prev = self._last_processed_stamp
                 jumps = self.buffer.jumps(prev if prev is not None and prev < stamp else None, stamp)
@@ -541,7 +533,7 @@ class EstimatorNode(Node):
         try:
             return fn(est, enc)
         except ValueError as e:
-            self._problem("estimate", f"seeded fit failed: {e}")
+            self._problem("estimate", f"seeded fit failed: {e}", "failed")
             return None
 
     def _wait_for_encoder(self, stamp: float) -> None:
@@ -628,9 +620,13 @@ class EstimatorNode(Node):
     def build_statuses(self, now: float) -> list[DiagnosticStatus]:
         """The current statuses: one per joint, then the pipeline (call with the lock held)."""
         image_age = None if self._last_image_arrival is None else now - self._last_image_arrival
-        images_stale = image_age is None or image_age > float(self.params["image_timeout_s"])
+        usable_age = None if self._last_usable_image_arrival is None else now - self._last_usable_image_arrival
         enc_age = self.buffer.age(now) if self.buffer is not None else math.inf
         enc_stale = self.buffer is None or self.buffer.is_stale(now)
+        ages = dict(now=now, log=self.inputs, setup_error="" if self.ready else (self.setup_error or "no estimator"),
+                    image_age=image_age, usable_image_age=usable_age,
+                    image_timeout_s=float(self.params["image_timeout_s"]), enc_age=enc_age, enc_stale=enc_stale)
+        stale_msg = joint_stale(**ages)
         # --- joints
         joint_statuses = []
         reports = self.monitor.reports() if self.monitor is not None else \
@@ -640,14 +636,8 @@ class EstimatorNode(Node):
         window = f"{self.monitor.config.coverage_window_s if self.monitor is not None else COVERAGE_WINDOW_S:g}"
         for j, (name, r) in enumerate(zip(self.joint_names, reports, strict=True)):
             check, raised_by, held = Check.STALE, RaisedBy.NONE, False
-            if not self.ready:
-                level, msg = Level.STALE, f"no estimate: the pipeline is not running ({self.setup_error})"
-            elif images_stale:
-                level, msg = Level.STALE, ("no image received yet" if image_age is None else
-                                           f"no images for {image_age:.1f} s")
-            elif enc_stale:
-                level, msg = Level.STALE, ("no encoder data (joint_states) received yet" if not math.isfinite(enc_age)
-                                           else f"no encoder data (joint_states) for {enc_age:.1f} s")
+            if stale_msg is not None:
+                level, msg = Level.STALE, stale_msg
             else:
                 level, msg, check, raised_by, held = r.level, r.message, r.check, r.raised_by, r.held
             values = [("encoder (deg)", _deg(r.encoder)), ("estimate (deg)", _deg(r.estimate)),
@@ -671,24 +661,11 @@ class EstimatorNode(Node):
                       ("image stamp (s)", _num(self._last_image_stamp, 6))]
             joint_statuses.append(self._status(name, level, msg, values))
         # --- pipeline
-        problems = self._active_problems(now)
-        if not self.ready:
-            state, level, msg = "not_estimating", Level.ERROR, f"not estimating: {self.setup_error}"
-        elif self._warming:
-            state, level, msg = "starting", Level.STALE, ("starting: compiling the pose fit (once after an install, "
-                                                          "under a minute; loaded from numba's cache after)")
-        elif images_stale:
-            topic = self._image_sub.topic_name
-            state, level, msg = "no_images", Level.STALE, (f"no image received yet on {topic}" if image_age is None
-                                                           else f"no images on {topic} for {image_age:.1f} s")
-        elif enc_stale:
-            state, level, msg = ("no_encoder", Level.WARN,
-                                 f"no encoder data on {self._joint_sub.topic_name}: estimating, not comparing")
-        elif problems:
-            state, level, msg = "input_problem", Level.WARN, problems[0][1].message
-        else:
-            state, level, msg = "running", Level.OK, f"running at {self._proc_rate.rate(now):.1f} Hz"
-        values = [("state", state), ("model", self.model_name or "none"), ("model path", self.model_path or "injected"),
+        state, level, msg = pipeline_state(**ages, warming=self._warming, image_topic=self._image_sub.topic_name,
+                                           joint_topic=self._joint_sub.topic_name, processed=self.counts["processed"],
+                                           rate_hz=self._proc_rate.rate(now), image_rate_hz=self._image_rate.rate(now))
+        values = [("state", state.value), ("model", self.model_name or "none"),
+                  ("model path", self.model_path or "injected"),
                   ("image topic", self._image_sub.topic_name), ("joint_states topic", self._joint_sub.topic_name),
                   ("image rate (Hz)", _num(self._image_rate.rate(now), 2)),
                   ("joint_states rate (Hz)", _num(self._joint_rate.rate(now), 2)),
@@ -706,10 +683,7 @@ class EstimatorNode(Node):
                    ("frames not compared", str(self.counts["not_compared"])),
                    ("joint_states rejected", str(self.buffer.rejected if self.buffer else 0)),
                    ("last image stamp (s)", _num(self._last_image_stamp, 6))]
-        by_kind: dict[str, list[str]] = {}
-        for k, v in problems:
-            by_kind.setdefault(k, []).append(f"{v.message} (x{v.count})")
-        values += [(f"problem: {k}", "; ".join(msgs)) for k, msgs in by_kind.items()]
+        values += self.inputs.key_values(now)
         return joint_statuses + [self._status("pipeline", level, msg, values)]
 
     # --- shutdown ---------------------------------------------------------------------------
