@@ -5,6 +5,7 @@ Most tests inject a deterministic estimator core (a test double that returns the
 of each image stamp from a table) so that the node's wiring, pairing and fault logic can be
 checked exactly; one test runs the real ONNX + fitting path with the tiny exported model.
 """
+import array
 import itertools
 import json
 import shutil
@@ -767,3 +768,157 @@ def test_best_effort_camera_with_a_reliable_subscription_is_reported(make_node):
             "problem: image_qos"]
     finally:
         drv.node.destroy_publisher(pub)
+
+
+# --- the bad-input table of docs/node.md: every row through the node's topics -------------------
+
+def bad_input_table() -> list[tuple[str, str, str]]:
+    """(topic, kind, diagnostic) of each row of docs/node.md's bad-input table."""
+    from pathlib import Path
+    text = (Path(__file__).resolve().parent.parent / "docs" / "node.md").read_text()
+    lines = text.split("<!-- bad-input table: test/test_node.py reads it -->", 1)[1].strip().splitlines()
+    rows = []
+    for line in lines[2:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
+        rows.append((cells[0], cells[1].strip("`"), cells[4].strip("`")))
+    return rows
+
+
+def _js(drv, stamp, names, pos):
+    m = JointState()
+    m.header.stamp = to_time(stamp)
+    m.name, m.position = list(names), [float(v) for v in pos]
+    drv.js_pub.publish(m)
+
+
+def _send_bad(sh, topic, kind):
+    """Send one message of this kind (after a good frame); returns nothing, moves the shared stamp on."""
+    drv = sh["drv"]
+    row, img = 1920, bytes(1920 * 480)
+    images = {"unsupported_encoding": dict(encoding="yuv422", step=1280, data=bytes(1280 * 480)),
+              "bad_size": dict(width=0, step=0, data=b""),
+              "size_mismatch": dict(width=320, height=240, step=960, data=bytes(960 * 240)),
+              "bad_endianness": dict(is_bigendian=2, data=img),
+              "bad_step": dict(step=1000, data=bytes(1000 * 480)),
+              "short_data": dict(step=row, data=bytes(row * 479)),
+              "long_data": dict(step=row, data=bytes(row * 481))}
+    last = sh["t"]  # the stamp of the last good frame
+    t = _tick(sh, 0.02)
+    if topic == "image" and kind in images:
+        drv.send_image(t, wait=False, **images[kind])
+    elif (topic, kind) == ("image", "zero_stamp"):
+        assert drv.send_image(0.0) is not None
+    elif (topic, kind) == ("image", "stamp_backwards"):
+        drv.send_joints(last - 1.0, motion(last - 1.0))
+        assert drv.send_image(last - 1.0) is not None
+    elif (topic, kind) == ("sync", "no_encoder_at_image"):
+        drv.send_joints(t, motion(t))
+        sh["t"] = t + 0.5
+        assert drv.send_image(sh["t"]) is not None
+    else:
+        js = {"zero_stamp": (0.0, J, [0.0] * 6), "length_mismatch": (t, J, [0.0] * 3),
+              "unknown_names": (t, [f"a{i}" for i in range(1, 7)], [0.0] * 6),
+              "missing_joints": (t + 0.6, J[:4], [0.0] * 4), "duplicate_names": (t, J + ["joint_a1"], [0.0] * 7),
+              "nonfinite_position": (t, J, [0.0, np.nan, 0, 0, 0, 0]),
+              "stamp_backwards": (last + 0.01 - 0.2, J, [0.0] * 6),
+              "clock_reset": (last + 0.01 - 5.0, J, [0.0] * 6)}[kind]  # from the newest sample
+        if kind == "length_mismatch":
+            m = JointState()
+            m.header.stamp = to_time(t)
+            m.name, m.position = list(J), [0.0] * 3
+            drv.js_pub.publish(m)
+        else:
+            _js(drv, *js)
+        sh["t"] = max(sh["t"], js[0])
+
+
+def test_the_bad_input_table_lists_every_kind():
+    from armpose_ros.inputs import REJECTIONS
+
+    rows = bad_input_table()
+    assert len(rows) == len(REJECTIONS) and {(t, k) for t, k, _ in rows} == set(REJECTIONS)
+
+
+@pytest.mark.parametrize("topic,kind,diagnostic", bad_input_table(), ids=lambda v: str(v)[:30])
+def test_each_row_of_the_bad_input_table_gives_its_diagnostic(shared, topic, kind, diagnostic):
+    drv, node = shared["drv"], shared["node"]
+    _goes_on(shared)  # a good frame first: the stamps are the shared node's
+    n = len(drv.diags)
+    _send_bad(shared, topic, kind)
+    arr = drv.wait_diag(lambda a: status(a, "pipeline").level == WARN and diagnostic in status(a, "pipeline").message,
+                        since=n)
+    assert arr is not None, f"no pipeline WARN saying '{diagnostic}'; last: {status(drv.diags[-1], 'pipeline').message}"
+    v = values(status(arr, "pipeline"))
+    assert v["state"] == "input_problem" and diagnostic in v[f"rejected {topic}: {kind}"], v
+    _goes_on(shared)
+    assert node.ready
+
+
+# --- bad input that lasts: the reason stays, "no data" is not said ----------------------------------
+
+def test_images_that_keep_arriving_rejected_say_why_not_no_images(make_node):
+    node, drv = make_node({"image_timeout_s": 0.3})
+    t = 8000.0
+    assert drv.frame(t, motion(t)) is not None
+    n = len(drv.diags)
+    yuv = array.array("B", bytes(1280 * 480))  # (bytes are checked byte by byte with ROS_PYTHON_CHECK_FIELDS)
+    end, sent = time.monotonic() + 1.0, 0
+    while time.monotonic() < end:
+        t += 0.05
+        drv.send_joints(t, motion(t))
+        drv.send_image(t, wait=False, encoding="yuv422", step=1280, data=yuv)
+        sent += 1
+        time.sleep(0.03)
+    arr = drv.wait_diag(lambda a: values(status(a, "pipeline"))["state"] == "images_rejected", since=n)
+    assert arr is not None, [status(a, "pipeline").message for a in drv.diags[n:]]
+    pipe = status(arr, "pipeline")
+    assert pipe.level == ERROR and "but none is usable for" in pipe.message
+    assert "unsupported image encoding 'yuv422'" in pipe.message
+    assert all(s.level == STALE and "no usable image for" in s.message and "yuv422" in s.message
+               for s in arr.status[:6])
+    assert not any("no images" in s.message for a in drv.diags[n:] for s in a.status)
+    count = int(values(pipe)["rejected image: unsupported_encoding"].split(",")[0])
+    assert 5 <= count <= sent, (count, sent)
+
+
+@pytest.mark.parametrize("kind", ["nonfinite_position", "unknown_names", "length_mismatch"])
+def test_unusable_joint_states_at_100_hz_keep_their_reason(make_node, kind):
+    node, drv = make_node({"encoder_timeout_s": 0.3})
+    t = 8100.0
+    assert drv.frame(t, motion(t)) is not None
+    n = len(drv.diags)
+    bad = {"nonfinite_position": (J, [np.nan] * 6), "unknown_names": ([f"kr6_{j}" for j in J], [0.0] * 6),
+           "length_mismatch": (J, [0.0] * 3)}[kind]
+    end = time.monotonic() + 1.0
+    k = 0
+    while time.monotonic() < end:
+        k += 1
+        m = JointState()
+        m.header.stamp = to_time(t + 0.01 * k)
+        m.name, m.position = list(bad[0]), [float(v) for v in bad[1]]
+        drv.js_pub.publish(m)
+        if k % 3 == 0:
+            drv.send_image(t + 0.01 * k, wait=False)
+        time.sleep(0.01)
+    reason = {"nonfinite_position": "joint_a1=nan", "unknown_names": "set the encoder_joint_names parameter",
+              "length_mismatch": "joint_states has 3 positions for 6 names"}[kind]
+    arr = drv.wait_diag(lambda a: values(status(a, "pipeline"))["state"] == "encoder_rejected", since=n)
+    assert arr is not None, [status(a, "pipeline").message for a in drv.diags[n:]]
+    pipe = status(arr, "pipeline")
+    assert pipe.level == WARN and "no usable encoder data on" in pipe.message and reason in pipe.message
+    assert all(s.level == STALE and "no usable encoder data for" in s.message and reason in s.message
+               for s in arr.status[:6])
+    assert drv.diags[-1] is not None and reason in status(drv.diags[-1], "pipeline").message  # still, at the end
+
+
+def test_before_the_first_frame_the_pipeline_is_not_running_at_zero_hz(make_node):
+    node, drv = make_node({"diagnostics_period_s": 0.05}, delay=1.0)
+    t = 8200.0
+    drv.send_joints(t, motion(t))
+    drv.send_image(t, wait=False)
+    arr = drv.wait_diag(lambda a: "no frame processed yet" in status(a, "pipeline").message, timeout=3.0)
+    assert arr is not None and status(arr, "pipeline").level == STALE
+    assert drv.wait_until(lambda: drv.estimates, timeout=5.0)
+    assert not any("running at 0.0 Hz" in status(a, "pipeline").message for a in drv.diags)
