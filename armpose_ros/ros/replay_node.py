@@ -314,11 +314,26 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(args=None) -> int:
-    from rclpy.utilities import remove_ros_args
+def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(the tool's own arguments, the program name + the ``--ros-args ... [--]`` parts for rclpy).  Not rclpy's
+    ``remove_ros_args``: it takes a bare ``OLD:=NEW`` for a (deprecated) ROS remap rule and strips it, which left
+    ``--remap /camera/image_raw:=/image`` without its argument."""
+    own, ros, in_ros = [], argv[:1], False
+    for a in argv[1:]:
+        if a == "--ros-args":
+            in_ros = True
+            ros.append(a)
+        elif in_ros and a == "--":
+            in_ros = False
+        else:
+            (ros if in_ros else own).append(a)
+    return own, ros
 
+
+def main(args=None) -> int:
     argv = sys.argv if args is None else list(args)
-    a = build_parser().parse_args(remove_ros_args(argv)[1:])
+    own, ros_argv = split_ros_args(argv)
+    a = build_parser().parse_args(own)
     try:
         bag = Bag(a.bag)
     except BagError as e:
@@ -328,7 +343,7 @@ def main(args=None) -> int:
         print(bag.info.summary())
         return 0
     use_package_dds_profile()  # images through shared memory, not fragmented UDP (config/fastdds.xml)
-    rclpy.init(args=argv)
+    rclpy.init(args=ros_argv)
     node = None
     rep = None
     try:
