@@ -52,8 +52,9 @@ def replay_command(exe: list[str], bag: Path, env: dict, timeout: float = 60.0) 
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
     try:
-        r = subprocess.run(exe + [str(bag), "--remap", "/camera/image_raw:=/image", "--wait-for-subscribers", "20", "--delay", "0.5",
-                                  "--quiet"], env=env, capture_output=True, text=True, timeout=timeout)
+        args = [str(bag), "--remap", "/camera/image_raw:=/image", "--wait-for-subscribers", "20", "--delay", "0.5",
+                "--quiet"]
+        r = subprocess.run(exe + args, env=env, capture_output=True, text=True, timeout=timeout)
     finally:
         ex.shutdown()
         th.join(timeout=5)
