@@ -5,17 +5,41 @@ projected with the calibrated camera: the camera estimate in cyan, the encoder
 reading in white (dashed where an encoder value is missing).  A panel in the
 top-left corner has one bar per joint: its length is the discrepancy relative to
 the joint's ERROR threshold, its colour the joint's level (green OK, amber WARN,
-red ERROR, grey STALE or not checkable).  All colours are RGB.
+red ERROR, grey STALE or not checked: low confidence, thresholds off, no encoder value), then the level
+word and the reason in short (``joint_label``).  The image stamp is written in the top-right corner.
+All colours are RGB.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .monitor import JointReport, Level
+from .monitor import Check, JointReport, Level, RaisedBy
 
 GREEN, AMBER, RED, GREY = (40, 200, 60), (255, 170, 0), (230, 30, 30), (150, 150, 150)
 CYAN, WHITE, YELLOW = (0, 220, 255), (255, 255, 255), (255, 230, 0)
 LEVEL_COLOUR = {Level.OK: GREEN, Level.WARN: AMBER, Level.ERROR: RED, Level.STALE: GREY}
+
+
+_RAISED = {RaisedBy.CAMERA: "threshold", RaisedBy.STEP: "step check", RaisedBy.ENCODER_JUMP: "encoder jump",
+           RaisedBy.EVIDENCE: "evidence"}
+_UNCHECKED = {Check.LOW_CONFIDENCE: "low confidence", Check.THRESHOLDS_OFF: "not checked",
+              Check.NO_ENCODER: "no encoder value", Check.STALE: "stale"}
+
+
+def joint_label(r: JointReport) -> str:
+    """The level word and the reason in short, e.g. 'ERROR step check', 'OK not checked', 'WARN held, low
+    confidence' (from the report's data, not its message)."""
+    why = _RAISED.get(r.raised_by, "")
+    if r.held:
+        why = "held, " + _UNCHECKED.get(r.check, "not checked")
+    elif not why and not r.checked:
+        why = _UNCHECKED.get(r.check, "not checked")
+    return f"{r.level.name} {why}".strip()
+
+
+def bar_colour(r: JointReport) -> tuple[int, int, int]:
+    """The level's colour where the joint was compared or raised; grey where an OK was no comparison."""
+    return LEVEL_COLOUR[r.level] if r.checked or r.level != Level.OK else GREY
 
 
 def skeleton_pixels(robot, camera, q) -> tuple[np.ndarray, list[tuple[int, int]]]:
@@ -40,8 +64,10 @@ def _draw_skeleton(img, uv, edges, colour, thickness=2):
 
 
 def draw_overlay(image_rgb: np.ndarray, robot, camera, q_estimate, q_encoder=None,
-                 reports: list[JointReport] | None = None, points=None, kept=None, status_text: str = "") -> np.ndarray:
-    """A copy of the image with the skeletons, the predicted points and the per-joint bars drawn on it."""
+                 reports: list[JointReport] | None = None, points=None, kept=None, status_text: str = "",
+                 stamp: float | None = None) -> np.ndarray:
+    """A copy of the image with the skeletons, the predicted points, the per-joint bars and the image ``stamp``
+    (s) drawn on it."""
     import cv2
 
     img = np.ascontiguousarray(image_rgb, dtype=np.uint8).copy()
@@ -62,6 +88,10 @@ def draw_overlay(image_rgb: np.ndarray, robot, camera, q_estimate, q_encoder=Non
         _draw_skeleton(img, uv, edges, CYAN, 2)
     if reports:
         _draw_bars(img, reports)
+    if stamp is not None:
+        text = f"stamp {stamp:.3f} s"
+        (w, _h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+        cv2.putText(img, text, (img.shape[1] - w - 8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
     if status_text:
         cv2.putText(img, status_text, (8, img.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, WHITE, 1, cv2.LINE_AA)
     return img
@@ -72,7 +102,7 @@ def _draw_bars(img, reports: list[JointReport]):
 
     x0, y0, row, bar_w = 8, 8, 18, 120
     h = row * (len(reports) + 1) + 8
-    panel = img[y0 - 4:y0 + h, x0 - 4:x0 + 285]
+    panel = img[y0 - 4:y0 + h, x0 - 4:x0 + 400]
     panel[:] = (panel * 0.35).astype(np.uint8)  # darken for contrast
     y = y0 + len(reports) * row + row - 3
     cv2.putText(img, "camera", (x0, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, CYAN, 1, cv2.LINE_AA)
@@ -80,7 +110,7 @@ def _draw_bars(img, reports: list[JointReport]):
     cv2.putText(img, "|d| / ERROR threshold", (x0 + 130, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, GREY, 1, cv2.LINE_AA)
     for k, r in enumerate(reports):
         y = y0 + k * row
-        colour = LEVEL_COLOUR[r.level] if r.checked or r.level == Level.STALE else GREY
+        colour = bar_colour(r)
         frac = 0.0
         if np.isfinite(r.discrepancy) and np.isfinite(r.error) and r.error > 0:
             frac = min(1.0, float(r.discrepancy / r.error))
@@ -92,7 +122,6 @@ def _draw_bars(img, reports: list[JointReport]):
             cv2.line(img, (xw, y + 1), (xw, y + row - 3), AMBER, 1)
         label = r.name.replace("joint_", "").upper()
         cv2.putText(img, label, (x0, y + row - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.42, colour, 1, cv2.LINE_AA)
-        text = "--" if not np.isfinite(r.discrepancy) else f"{np.degrees(r.discrepancy):5.1f} deg"
-        if not r.checked and r.level != Level.STALE:
-            text += " (low conf)" if np.isfinite(r.encoder) else " (no enc)"
+        text = ("--" if not np.isfinite(r.discrepancy) else f"{np.degrees(r.discrepancy):5.1f} deg") + \
+            "  " + joint_label(r)
         cv2.putText(img, text, (x0 + 46 + bar_w, y + row - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.38, WHITE, 1, cv2.LINE_AA)

@@ -577,7 +577,8 @@ class EstimatorNode(Node):
         with self._lock:
             reports = self.monitor.reports()
         out = draw_overlay(rgb, self.estimator.robot, self.camera, est.q, enc, reports, est.points, est.kept,
-                           status_text=f"{self.model_name}  dropped {self.counts['dropped']}")
+                           status_text=f"{self.model_name}  dropped {self.counts['dropped']}",
+                           stamp=stamp_to_sec(img.header.stamp))
         m = Image()
         m.header = img.header
         m.height, m.width = out.shape[:2]
