@@ -142,3 +142,40 @@ def test_source_tree_node_module_runs_main(params_file, ros_env):
             proc.communicate()
     assert proc.returncode == 0, "".join(lines) + out
     assert "Traceback" not in out
+
+
+KERNEL_CHECK = """
+import armpose_ros, armpose_ros.fitting as f, armpose_ros.fit_kernels as k
+f.warm_up()
+ds = [d for d in vars(k).values() if hasattr(d, "stats") and hasattr(d.stats, "cache_misses")]
+misses = sum(len(d.stats.cache_misses) for d in ds)
+hits = sum(sum(d.stats.cache_hits.values()) for d in ds)
+print(armpose_ros.__file__, len(ds), hits, misses)
+"""
+
+
+def test_the_readme_ros_section_as_written(colcon_install, ros_env, tmp_path):
+    """The README's ROS section, line by line: after ``colcon build``, ``source install/setup.bash`` works, the
+    installed package is the one imported, its compiled kernels load without compiling, and the installed replay
+    executable plays a bag with ``--remap /camera/image_raw:=/image``."""
+    from test_replay_cli import replay_command, tiny_bag
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## In a ROS 2 workspace", 1)[1].split("\n## ", 1)[0]
+    assert "source install/setup.bash" in section and "colcon build" in section
+    assert "replay BAG --remap /camera/image_raw:=/image" in section
+    setup = colcon_install / "setup.bash"
+    assert setup.is_file(), "colcon-bash is not installed: no install/setup.bash"
+    prefix = colcon_install / "armpose_ros"
+    env = dict(os.environ, **ros_env, PYTHONUNBUFFERED="1")
+    env.pop("AMENT_PREFIX_PATH", None)
+    r = subprocess.run(["bash", "-c", f"source {setup} && python -c '{KERNEL_CHECK}'"], env=env, capture_output=True,
+                       text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    path, n, hits, misses = r.stdout.split()[-4:]
+    assert Path(path).is_relative_to(prefix), path  # the installed package, not the source tree's
+    assert int(n) > 5 and int(hits) > 0 and int(misses) == 0, r.stdout  # loaded, not compiled
+    bag = tiny_bag(tmp_path / "bag")
+    exe = ["bash", "-c", f'source {setup} && exec {prefix}/lib/armpose_ros/replay "$@"', "replay"]
+    rc, out, count = replay_command(exe, bag, env)
+    assert rc == 0 and count == 10, out
