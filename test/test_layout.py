@@ -13,7 +13,8 @@ ROS_LIBS = {"rclpy", "launch", "launch_ros"}
 NODE_MODULE = "armpose_ros.ros.estimator_node"
 # the two tools that run the node itself (the replay harness, in this process or as a child, and the latency
 # benchmark): they may import the node class, and nothing else of its module
-NODE_HOSTS = {"offline.bags.bagrun": {"EstimatorNode", "spin"}, "benchmarks.node_latency": {"EstimatorNode"}}
+NODE_HOSTS = {"offline.bags.bagrun": {"EstimatorNode", "spin"}, "benchmarks.node_latency": {"EstimatorNode"},
+              "benchmarks.fuzz": {"EstimatorNode"}}
 
 
 def module_name(path: Path) -> str:
