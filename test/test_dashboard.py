@@ -349,3 +349,12 @@ def test_the_dashboard_docs_list_every_parameter_with_its_default():
         d = p.default
         assert rows[name] == (d or '""') if isinstance(d, str) else json.loads(rows[name]) == d, name
         assert len(p.description) > 10, name
+
+
+def test_every_check_the_monitor_publishes_is_shown_as_checked_or_not():
+    """The page's two lists cover the monitor's ``check`` values exactly: a new one cannot show as OK unnoticed."""
+    from armpose_ros.dashboard.state import CHECKED, NOT_CHECKED_TEXT
+    from armpose_ros.monitor import Check
+
+    assert set(CHECKED) | set(NOT_CHECKED_TEXT) == {c.value for c in Check}
+    assert not set(CHECKED) & set(NOT_CHECKED_TEXT)

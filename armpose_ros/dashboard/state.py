@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 
 LEVEL_NAMES = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 # the ``check`` key's values (armpose_ros.monitor.Check) under which a level means the camera compared the joint
-CHECKED = ("warn_and_error", "error_only")
+CHECKED = ("warn_and_error", "warn_only", "error_only")
 NOT_CHECKED_TEXT = {"low_confidence": "cannot be checked now (low confidence)",
+                    "thresholds_off": "not checked by the camera at any size (thresholds off)",
                     "no_encoder": "not compared (no encoder value at this image)",
                     "stale": "cannot be checked now (stale)"}
 
@@ -74,7 +75,8 @@ def joint_view(joint: str, st: Status) -> dict:
         display, note = "UNCHECKED", NOT_CHECKED_TEXT.get(check, "cannot be checked now")
     else:
         display = level
-        note = {"error_only": "ERROR threshold only", "low_confidence": "cannot be checked now",
+        note = {"error_only": "ERROR threshold only", "warn_only": "WARN threshold only",
+                "low_confidence": "cannot be checked now",
                 "no_encoder": "not compared"}.get(check, "")
         if v.get("held") == "true":
             note = (note + "; " if note else "") + "level held (cannot be checked now)"

@@ -439,13 +439,8 @@ class Session:
         rec = getattr(self, "recorder", None)
         if rec is not None:
             rec.close()
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
+        if self.proc is not None:
+            interrupt(self.proc)
         for ex in self._executors:
             ex.shutdown(timeout_sec=2.0)
         for th in self._threads:
@@ -515,3 +510,15 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def interrupt(proc: subprocess.Popen, timeout: float = 10.0) -> int | None:
+    """Stop a child node as Ctrl-C would (SIGINT: it shuts down cleanly), killing it after ``timeout`` s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+    return proc.returncode

@@ -4,7 +4,6 @@ domain, its address read from its first line, stopped with SIGINT."""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -48,14 +47,9 @@ class DashboardChild:
             raise RuntimeError("the dashboard did not start:\n" + "\n".join(self.log))
 
     def close(self) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        return self.proc.returncode
+        from offline.bags.bagrun import interrupt
+
+        return interrupt(self.proc)
 
     def __enter__(self):
         return self

@@ -864,6 +864,21 @@ def read_ground_truth(bag) -> dict:
     raise FileNotFoundError(f"{bag}: no faults.json and no ground-truth topic: not a scenario bag")
 
 
+TEST_BAGS = SOURCE_ROOT / "data" / "bags" / "test"
+
+
+def cached_bag(name: str, cache: Path = TEST_BAGS) -> Path:
+    """The rendered bag of config/scenarios/<name>.yaml, kept under ``cache`` by the scenario's hash (an older
+    rendering of it is removed): what the tests replay."""
+    sc = load_scenario(SOURCE_ROOT / "config" / "scenarios" / f"{name}.yaml")
+    out = Path(cache) / f"{name}-{sc.hash()}"
+    if not (out / "metadata.yaml").is_file():
+        for old in Path(cache).glob(f"{name}-*"):
+            shutil.rmtree(old, ignore_errors=True)
+        build_bag(sc, out, progress=False, workers=1)
+    return out
+
+
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------

@@ -9,7 +9,8 @@ moved 81.4 -> 80.1 mm), so the data grows with the training: a renderer process 
 chunk of ``--chunk`` images after another, each with a seed of its own that no run reuses: the checkpoint carries
 the next one) feeds a pool; batches are drawn from the pool and a chunk leaves it once its images have been
 trained on ``--max-uses`` times on average.  When the pool runs dry the trainer waits for the renderer, so an image
-is never used more than that, and the CPU goes where it is short.  ``log.csv`` gets one row per validation
+is never used more than that; while the pool is full the renderer waits (``--ahead`` chunks rendered), so the
+CPU goes where it is short.  ``log.csv`` gets one row per validation
 (``--eval-minutes``) with both rates (images rendered and trained per hour), the images seen and the distinct ones.
 
 The learning rate warms up and decays over the run's ``--hours`` (a warm restart per run); ``last.pt`` (weights,
@@ -397,7 +398,8 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
             plot_curves(csv_path, out / "curves.png")
         if done:
             break
-        new = next_chunk(block=False)
+        # a new chunk only into a free place: else the renderer, its queue full, waits and the cores train
+        new = next_chunk(block=False) if len(pool.chunks) < cfg.pool_chunks else None
         if new is not None:
             pool.add(new)
             counters.distinct_images += len(new.images)

@@ -10,7 +10,6 @@ ARMPOSE_BAG_TEST_ESTIMATOR=oracle runs the same tests with the ground-truth test
 """
 import os
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -27,16 +26,9 @@ PARAMS = {"diagnostics_period_s": 0.25, "onnx_threads": 2}
 
 
 def scenario_bag(name: str) -> Path:
-    """The rendered bag of config/scenarios/<name>.yaml (cached by the scenario's hash)."""
-    from offline.bags.scenario import build_bag, load_scenario
+    from offline.bags.scenario import cached_bag
 
-    sc = load_scenario(ROOT / "config" / "scenarios" / f"{name}.yaml")
-    out = CACHE / f"{name}-{sc.hash()}"
-    if not (out / "metadata.yaml").is_file():
-        for old in CACHE.glob(f"{name}-*"):
-            shutil.rmtree(old, ignore_errors=True)
-        build_bag(sc, out, progress=False, workers=1)
-    return out
+    return cached_bag(name, CACHE)
 
 
 @pytest.fixture(scope="module")

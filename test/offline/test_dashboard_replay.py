@@ -28,15 +28,9 @@ WATCH_J2 = """() => { window.__raised = null;
 
 
 def scenario_bag(name: str) -> Path:
-    from offline.bags.scenario import build_bag, load_scenario
+    from offline.bags.scenario import cached_bag
 
-    sc = load_scenario(ROOT / "config" / "scenarios" / f"{name}.yaml")
-    out = CACHE / f"{name}-{sc.hash()}"
-    if not (out / "metadata.yaml").is_file():
-        for old in CACHE.glob(f"{name}-*"):
-            shutil.rmtree(old, ignore_errors=True)
-        build_bag(sc, out, progress=False, workers=1)
-    return out
+    return cached_bag(name, CACHE)
 
 
 def test_the_dashboard_follows_a_replayed_fault_and_says_when_the_estimator_is_gone(ros_env, chromium, tmp_path):
