@@ -96,6 +96,7 @@ def run(args) -> int:
     domain = random.SystemRandom().randint(1, 100)
     params = {**overrides, "diagnostics_period_s": 0.5, "onnx_threads": args.onnx_threads}
     pairs = []
+    kept_otherwise: list[dict] = []  # --rescore: recordings kept although this run would make them otherwise
     n_kept = 0
     t0 = time.time()
     for i, d in enumerate(scen):
@@ -105,10 +106,12 @@ def run(args) -> int:
         rec = work / "recordings" / sc.name
         done = (rec / "session.json").is_file() and (truth / "metadata.yaml").is_file() and \
             json.loads((truth / "faults.json").read_text()).get("scenario_hash") == sc.hash()
-        if done and not args.restart:  # kept only if made as this run would make it
+        if done and not args.restart:  # kept only if made as this run would make it (or with --rescore)
             stale = stale_recording(rec) or recorded_otherwise(rec, args.estimator, model, params,
                                                                not args.node_process)
-            if not stale:
+            if stale and args.rescore:
+                kept_otherwise.append({"bag": sc.name, "why": stale})
+            if not stale or args.rescore:
                 print(f"[{i + 1}/{len(scen)}] {sc.name}: already replayed, kept", flush=True)
                 pairs.append((truth, rec))
                 n_kept += 1
@@ -144,7 +147,8 @@ def run(args) -> int:
                 "node": "child process" if args.node_process else "in-process",
                 "bags_reused": bool(args.reuse_bags), "params_file": args.params_file, "overrides": overrides,
                 "machine": platform.platform(),
-                "cpus": os.cpu_count(), "wall_min": round((time.time() - t0) / 60, 2)}
+                "cpus": os.cpu_count(), "wall_min": round((time.time() - t0) / 60, 2),
+                "kept_otherwise": kept_otherwise}
     prev = out / "fault_detection.json"
     if n_kept == len(scen) and prev.is_file():  # nothing replayed now: the replay's own facts stay
         before = json.loads(prev.read_text()).get("run", {})
@@ -190,6 +194,9 @@ def main(argv=None) -> int:
                          "defaults")
     ap.add_argument("--keep-bags", action="store_true", help="keep the rendered image bags")
     ap.add_argument("--restart", action="store_true", help="replay bags that were replayed already")
+    ap.add_argument("--rescore", action="store_true",
+                    help="keep every earlier replay, also one made otherwise (another model file, camera or node "
+                         "parameters: listed in the results' run.kept_otherwise), and replay only the missing ones")
     ap.add_argument("--reuse-bags", action="store_true",
                     help="with --restart: replay the image bags kept by an earlier --keep-bags run (same plan) "
                          "instead of rendering them again")

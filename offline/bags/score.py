@@ -440,10 +440,23 @@ def category(f: dict) -> str:
     return f["kind"]
 
 
+AFTER_END_S = 1.5  # a false alarm this soon after a fault on its joint ended: most likely the encoder's return
+
+
+def _after_fault_end(a: dict, faults: list[dict]) -> str | None:
+    """The kind of the fault on the alarm's joint (or on all joints) that ended at most AFTER_END_S before it, or
+    None: the alarm the encoder's jump back to the truth raised, the step check not seeing it as a return."""
+    for f in faults:
+        if f["bag"] == a["bag"] and f["joint_name"] in (a["joint"], "all") and 0.0 <= a["t"] - f["end"] <= AFTER_END_S:
+            return category(f)
+    return None
+
+
 def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str = "fault detection") -> dict:
     faults = [dict(f, bag=s.name) for s in scores for f in s.faults]
     healthy_min = sum(s.healthy_s for s in scores) / 60.0
     fa = [dict(a, bag=s.name) for s in scores for a in s.false_alarms]
+    fa = [dict(a, after_fault=_after_fault_end(a, faults)) for a in fa]
     fa_warn = [a for a in fa if a["level"] in ("WARN", "ERROR")]
     fa_err = [a for a in fa if a["level"] == "ERROR"]
     by_kind = {}
@@ -532,6 +545,7 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
         "healthy_min": round(healthy_min, 3),
         "faults_total": len(faults), "faults_by_kind": by_kind,
         "false_alarms": {"warn_or_error": len(fa_warn), "error": len(fa_err),
+                         "after_a_fault_end": sum(_after_fault_end(a, faults) is not None for a in fa_warn),
                          "warn_or_error_per_minute": round(len(fa_warn) / healthy_min, 3) if healthy_min else None,
                          "error_per_minute": round(len(fa_err) / healthy_min, 3) if healthy_min else None,
                          "error_time_on_healthy_s": round(error_time, 3), "list": fa[:200]},
@@ -643,11 +657,14 @@ def markdown(s: dict, out_dir: Path, md_dir: Path) -> str:
     L += ["", "## False alarms on healthy stretches", "",
           f"{fa['warn_or_error']} alarms (WARN or worse; {_fmt(fa['warn_or_error_per_minute'], 3)} per minute), "
           f"{fa['error']} of them reaching ERROR, {fa['error_time_on_healthy_s']:.1f} s at ERROR; "
-          f"{len(s['isolation_errors'])} alarms on other joints during faults."]
+          f"{len(s['isolation_errors'])} alarms on other joints during faults. "
+          f"{fa.get('after_a_fault_end', 0)} of the {fa['warn_or_error']} began within {AFTER_END_S:g} s after a "
+          "fault on the same joint ended (the encoder's jump back to the truth, not seen as a return)."]
     if fa["list"]:
-        L += ["", "| bag | joint | t (s) | lasted (s) | worst level | occluded |", "|---|---|---|---|---|---|"]
-        L += [f"| {a['bag']} | {a['joint']} | {a['t']:.2f} | {a['duration_s']:.2f} | {a['level']} | {a['occluded']} |"
-              for a in fa["list"][:30]]
+        L += ["", "| bag | joint | t (s) | lasted (s) | worst level | occluded | after the end of |",
+              "|---|---|---|---|---|---|---|"]
+        L += [f"| {a['bag']} | {a['joint']} | {a['t']:.2f} | {a['duration_s']:.2f} | {a['level']} | {a['occluded']} | "
+              f"{a.get('after_fault') or '-'} |" for a in fa["list"][:40]]
     L += ["", "## Estimation error (deg, |estimate - truth| at every estimate)", "",
           "| joint | RMSE | MAE | p95 | max | RMSE occluded |", "|---|---|---|---|---|---|"]
     ea, eo = s["estimation_error_deg"]["all"], s["estimation_error_deg"].get("occluded", {})

@@ -259,3 +259,15 @@ def test_by_default_detection_is_during_the_fault_and_an_alarm_after_it_is_repor
     # the a6 WARN raised at 10 s, after the a2 offset ended (8 s), is a false alarm now
     assert [(a["joint"], a["t"]) for a in sc.false_alarms] == [("joint_a6", 10.0)]
     assert sc.error_time_healthy_s == 0.0  # the a2 ERROR that lingers is the fault's (alarm_after_end_s)
+
+
+def test_a_false_alarm_just_after_a_fault_on_its_joint_is_tied_to_that_fault():
+    from offline.bags.score import AFTER_END_S, _after_fault_end
+
+    faults = [{"bag": "b", "joint_name": "joint_a4", "kind": "drift", "start": 10.0, "end": 15.0, "size": 3.0},
+              {"bag": "b", "joint_name": "all", "kind": "dropout", "start": 30.0, "end": 32.0, "size": None}]
+    assert _after_fault_end({"bag": "b", "joint": "joint_a4", "t": 15.4}, faults) == "drift"
+    assert _after_fault_end({"bag": "b", "joint": "joint_a5", "t": 15.4}, faults) is None  # another joint
+    assert _after_fault_end({"bag": "b", "joint": "joint_a4", "t": 15.0 + AFTER_END_S + 0.1}, faults) is None
+    assert _after_fault_end({"bag": "b", "joint": "joint_a2", "t": 32.5}, faults) == "dropout"
+    assert _after_fault_end({"bag": "c", "joint": "joint_a4", "t": 15.4}, faults) is None
