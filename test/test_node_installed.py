@@ -102,6 +102,15 @@ def test_installed_estimator_starts_publishes_diagnostics_and_exits_on_sigint(co
             assert pipe.level == DiagnosticStatus.ERROR
             assert "model file not found" in pipe.message and str(model) in pipe.message
         assert proc.poll() is None, "the node exited on its own"
+        # the install compiled the pose fit's kernels (setup.py): the node loads them, it does not spend its first
+        # minute compiling (state "starting" while it warms up)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 20.0:
+            v = {kv.key: kv.value for kv in got[-1].status[-1].values}
+            if v.get("state") != "starting":
+                break
+            time.sleep(0.2)
+        assert v.get("state") != "starting", f"still starting after 20 s: {got[-1].status[-1].message}"
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=15)
     finally:
