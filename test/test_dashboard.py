@@ -20,6 +20,15 @@ ROOT = Path(__file__).resolve().parent.parent
 E = "armpose_estimator: "
 
 
+def run_async(coro):
+    """``asyncio.run`` in a thread of its own: the session's Playwright (the browser tests' sync API) keeps an event
+    loop running in the main thread, where ``asyncio.run`` refuses to start another."""
+    import concurrent.futures
+
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
+        return ex.submit(asyncio.run, coro).result()
+
+
 def joint_status(name="joint_a2", level=0, check="warn_and_error", disc="1.250", message="encoder agrees", **extra):
     values = {"check": check, "encoder (deg)": "10.000", "estimate (deg)": "11.250", "discrepancy (deg)": disc,
               "warn threshold (deg)": "30.000", "error threshold (deg)": "40.000", "confidence": "0.995",
@@ -209,7 +218,7 @@ def test_the_websocket_pushes_history_state_and_at_most_max_fps_frames(server):
             pusher.join()
         return got
 
-    got = asyncio.run(client())
+    got = run_async(client())
     import json
     kinds = [json.loads(t)["type"] for t in got["text"]]
     assert kinds[:2] == ["history", "state"] and kinds.count("state") >= 2
@@ -284,7 +293,7 @@ def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
             return seen, frames
 
     try:
-        seen, frames = asyncio.run(watch())
+        seen, frames = run_async(watch())
     finally:
         ex.shutdown()
         th.join(timeout=5)
