@@ -922,3 +922,16 @@ def test_before_the_first_frame_the_pipeline_is_not_running_at_zero_hz(make_node
     assert arr is not None and status(arr, "pipeline").level == STALE
     assert drv.wait_until(lambda: drv.estimates, timeout=5.0)
     assert not any("running at 0.0 Hz" in status(a, "pipeline").message for a in drv.diags)
+
+
+def test_the_published_estimate_is_wrapped(make_node):
+    """One pose, one value on ~/joint_states: joint 6 read as 350 deg is published as -10 deg."""
+    node, drv = make_node()
+    t = 9100.0
+    q = np.array(motion(t), float)
+    q[5] = np.radians(350.0)
+    node.estimator.table[round(t, 6)] = q
+    js = drv.frame(t, motion(t))
+    assert js is not None
+    assert np.degrees(js.position[5]) == pytest.approx(-10.0)
+    assert all(-np.pi <= p < np.pi for p in js.position)
