@@ -479,7 +479,7 @@ def summarize(scores: list[BagScore], *, delay_limit_s: float = 1.0, title: str 
                       else None}
 
     def lasting(f):  # an offset present from the bag's first frame (a lost mastering): it never jumps
-        return f["kind"] == "offset" and float(f["start"]) <= 0.0
+        return category(f) == NEVER_JUMPING[0]
 
     def required(f):  # the acceptance: offsets >= 5 deg on joints 1-3, >= 10 deg on joints 4-5 (the jumps)
         if f["kind"] != "offset" or f["joint"] == "all" or lasting(f):
