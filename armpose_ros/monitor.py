@@ -116,6 +116,7 @@ HELD = "level held until a check clears it"
 NOT_COMPARED = "not compared: no encoder value at this image"
 WITHIN = "within the absolute thresholds"  # after a step or evidence alarm: what the absolute check found
 JUMP_ONLY = "the camera does not confirm it yet"  # in the message of an alarm raised by the encoder's jump alone
+NOISY_WINDOW_S = 1.0  # two encoder jumps of the step WARN threshold within this long: the encoder is noisy
 STEP_JUMP_HOLD_S = 1.5  # an alarm raised by the encoder's jump alone, the camera not confirming it, lasts this long
 STEP_OFF = 180.0  # a step threshold this large (or larger) is never exceeded: the joint's step check is off
 # an absolute threshold this large (or larger) is off: a wrapped discrepancy is at most 180 deg, and one near a half
@@ -340,11 +341,18 @@ class _Step:
             if self.velocities and jump is None:
                 self.last_jump = de - float(np.median(self.velocities)) * dt
             self.velocities.append(de / dt)
+        # a noisy encoder: it jumped at least twice in the last second before this sample; its jumps back and forth
+        # are one fault, whose alarm lasts until they stop (its last jump, back to the truth, is not a new one)
+        noisy = sum(tj >= t - NOISY_WINDOW_S and abs(jmp) >= warn for tj, jmp in self.jumps) >= 2
         if abs(self.last_jump) >= cfg.step_encoder_fraction * warn:
             self.jumps.append((t, self.last_jump))
         self.enc = (t, e)
-        while self.jumps and self.jumps[0][0] < t - cfg.step_window_s - 2 * cfg.step_persistence_s:
+        while self.jumps and self.jumps[0][0] < t - max(NOISY_WINDOW_S, cfg.step_window_s + 2 * cfg.step_persistence_s):
             self.jumps.popleft()
+        if noisy and self.level != Level.OK and abs(self.last_jump) >= warn:
+            if self.alone:
+                self.raised_t = t  # held STEP_JUMP_HOLD_S from the last jump
+            return
         if self.level != Level.OK and self.last_jump * self.enc_jump < 0 and \
                 abs(self.last_jump) >= cfg.clear_fraction * abs(self.enc_jump):
             self.restart()  # the encoder jumped back
@@ -411,13 +419,13 @@ class _Step:
                 tj, jmp = self._encoder_jump(since - cfg.step_window_s, thr, cfg)
                 # the discrepancy moved against the encoder's jump: the encoder jumped, not the camera's reading; unless
                 # the jump brought the encoder most of its size back to what the camera sees, from an alarm or from a
-                # disagreement of the step ERROR threshold: its return to the truth (the end of a stuck or drifting
-                # reading), not a new fault (from a smaller disagreement the same test would hide an offset of the
-                # camera's own error's sign)
+                # disagreement of the step ERROR threshold (twice the WARN one where ERROR is off): its return to the
+                # truth (the end of a stuck or drifting reading), not a new fault (from a smaller disagreement the
+                # same test would hide an offset of the camera's own error's sign)
                 pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
                 pre = float(np.median(pre)) if pre.size else b0
                 back = (alarmed and abs(pre) - abs(m) >= cfg.clear_fraction * abs(jmp)) or \
-                    (abs(pre) >= error and abs(pre) - abs(m) >= 0.5 * abs(jmp))
+                    (abs(pre) >= min(error, 2 * warn) and abs(pre) - abs(m) >= 0.5 * abs(jmp))
                 if jmp * float(wrap_angle(m - b0)) < 0 and not back:
                     size = max(self.value, abs(float(wrap_angle(m - pre))))  # also across the encoder's jump
                     if size >= error and abs(jmp) >= cfg.step_encoder_fraction * error:

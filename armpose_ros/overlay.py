@@ -76,8 +76,10 @@ def draw_overlay(image_rgb: np.ndarray, robot, camera, q_estimate, q_encoder=Non
         ok = pr.in_image
         if kept is not None:
             ok = ok & np.asarray(kept, bool)
-        for u, v in pr.uv[ok].astype(int):
-            img[max(v - 1, 0):v + 1, max(u - 1, 0):u + 1] = YELLOW
+        uv = pr.uv[ok].astype(int)
+        for du in (-1, 0):  # a 2x2 dot a point, in one indexed write each (a Python loop over them costs ms)
+            for dv in (-1, 0):
+                img[np.clip(uv[:, 1] + dv, 0, None), np.clip(uv[:, 0] + du, 0, None)] = YELLOW
     if q_encoder is not None:
         qe = np.asarray(q_encoder, dtype=float)
         if np.all(np.isfinite(qe)):

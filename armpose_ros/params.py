@@ -150,11 +150,13 @@ DASHBOARD_PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
                                                        "shown as the live view"),
     "max_fps": (10.0, "live view: at most this many JPEG frames a second to each browser"),
     "jpeg_quality": (80, "live view: JPEG quality (1-100)"),
+    "live_view_scale": (0.5, "live view: the image is scaled by this before it is sent (1.0: full size); half size "
+                             "costs the browser a quarter of the decoding"),
     "history_s": (600.0, "seconds of per-joint discrepancy history kept for the strip charts"),
     "alarm_log_size": (500, "alarms kept in the alarm log (the oldest are dropped)"),
     "estimator_timeout_s": (3.0, "no diagnostics from the estimator for this long (s): the page's banner says it "
                                  "is gone"),
     "image_timeout_s": (2.0, "no live image for this long (s): the live view says so"),
-    "nice": (5, "the dashboard process lowers its CPU priority by this much (os.nice) so that on a busy machine the "
-                "estimator comes first (0: not)"),
+    "nice": (19, "the dashboard process lowers its CPU priority by this much (os.nice) so that on a busy machine the "
+                 "estimator comes first (0: not)"),
 }.items()}

@@ -48,6 +48,26 @@ def browser_main(url: str, seconds: float) -> None:
     print(json.dumps(out), flush=True)
 
 
+def proc_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) a running process has used, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def self_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def children_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)  # the waited-for descendants: the browser and its helpers
+    return r.ru_utime + r.ru_stime
+
+
 def node_args(a) -> argparse.Namespace:
     """node_latency's settings at its defaults (the node's parameters), with this script's frame count."""
     from armpose_ros.params import PARAMETERS
@@ -88,6 +108,13 @@ def markdown(res: dict) -> str:
         ch = f"{100 * (y - x) / x:+.1f} %" if isinstance(x, float) and x else f"{y - x:+g}"
         lines.append(f"| {name} | {x:.2f} | {y:.2f} | {ch} |" if isinstance(x, float)
                      else f"| {name} | {x} | {y} | {ch} |")
+    cw = res.get("cpu_cores", {})
+    if cw:
+        lines += ["", "CPU used during the runs (cores: CPU time / wall time): estimator and image publisher "
+                  f"{cw['without']['estimator_and_publisher']:.2f} alone, "
+                  f"{cw['with_dashboard']['estimator_and_publisher']:.2f} with the dashboard; the dashboard "
+                  f"{cw['with_dashboard']['dashboard']:.2f}; the browser {cw['with_dashboard']['browser']:.2f} "
+                  "(over its whole life, page load included)."]
     c = res["criterion"]
     lines += ["", f"Criterion: end-to-end p50 with the dashboard within {100 * LIMIT:.0f} % of the p50 without: "
               f"**{'met' if c['met'] else 'NOT met'}** ({100 * c['p50_change']:+.1f} %).", "",
@@ -121,21 +148,30 @@ def main(argv=None) -> None:
     args = node_args(a)
     node_latency.load_images(a.images)  # renders and caches them before either run
     print("dashboard_latency: run 1, the estimator alone", flush=True)
+    c0, w0 = self_cpu_s(), time.monotonic()
     without = node_latency.run(args)
+    cpu = {"without": {"estimator_and_publisher": (self_cpu_s() - c0) / (time.monotonic() - w0)}}
     print("dashboard_latency: run 2, with the dashboard and a browser", flush=True)
     run_s = (a.frames + a.warmup) / a.rate + 40
     with DashboardChild(port=0) as dash:
+        b0, bw = children_cpu_s(), time.monotonic()
         browser = subprocess.Popen([sys.executable, __file__, "--browser", dash.url, "--seconds", str(run_s)],
                                    stdout=subprocess.PIPE, text=True)
         time.sleep(5)  # the page is open and connected
+        c0, d0, w0 = self_cpu_s(), proc_cpu_s(dash.proc.pid), time.monotonic()
         with_dash = node_latency.run(args)
+        w = time.monotonic() - w0
+        cpu["with_dashboard"] = {"estimator_and_publisher": (self_cpu_s() - c0) / w,
+                                 "dashboard": (proc_cpu_s(dash.proc.pid) - d0) / w}
         out, _ = browser.communicate(timeout=run_s + 60)
+        cpu["with_dashboard"]["browser"] = (children_cpu_s() - b0) / (time.monotonic() - bw)
     seen = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
     p0, p1 = without["end_to_end_ms"]["p50"], with_dash["end_to_end_ms"]["p50"]
     res = {"benchmark": "dashboard_latency", "date": datetime.now(UTC).isoformat(timespec="seconds"),
            "model": without["model"]["name"], "machine": without["machine"],
            "settings": {"frames": a.frames, "warmup": a.warmup, "rate_hz": a.rate, "images": a.images},
            "without": summary(without), "with_dashboard": summary(with_dash), "browser": seen,
+           "cpu_cores": cpu,  # CPU time / wall time of each process during its run (1.0: one core busy)
            "criterion": {"limit": LIMIT, "p50_change": (p1 - p0) / p0, "met": bool(p1 <= (1 + LIMIT) * p0)}}
     dest = Path(a.out) if a.out else ROOT / "benchmarks" / "results"
     dest.mkdir(parents=True, exist_ok=True)

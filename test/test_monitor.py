@@ -784,3 +784,56 @@ def test_the_reported_estimate_is_wrapped():
         r = mon.update(0.0, est, np.ones(6), enc)[5]
         assert np.degrees(r.estimate) == pytest.approx(-10.0)
         assert np.degrees(r.discrepancy) == pytest.approx(0, abs=1e-9)
+
+
+def test_the_end_of_a_drift_on_a_joint_without_a_step_error_threshold_raises_nothing():
+    """A drift that reached 15 deg on joint 4 (step ERROR off, as the shipped wrist's) ends with the encoder's jump back
+    to the truth: the discrepancy falls from 15 deg to the camera's few, a return, not a new fault. The same jump from
+    agreement (a real 15 deg step) is still raised."""
+    cfg = dict(warn_deg=(40.0,) * 6, error_deg=(50.0,) * 6, step_warn_deg=(3.0, 3.0, 3.0, 5.0, 5.0, 180.0),
+               step_error_deg=(8.0, 8.0, 8.0, 180.0, 180.0, 180.0))
+
+    def drift(t):
+        q = motion(t)
+        if 2.0 <= t < 8.0:
+            q[3] += np.radians(2.5 * (t - 2.0))  # 15 deg at 8 s, then back at once
+        return q
+
+    def step(t):
+        q = motion(t)
+        q[3] += np.radians(15.0) * (t >= 8.0)
+        return q
+
+    ts, lv = run(step_monitor(**cfg), 12.0, drift, estimate=biased)
+    after = ts >= 8.0
+    onsets = after[1:] & (lv[1:, 3] >= Level.WARN) & (lv[:-1, 3] == Level.OK)
+    assert not onsets.any(), ts[1:][onsets]
+    ts, lv = run(step_monitor(**cfg), 12.0, step, estimate=biased)
+    assert (lv[ts >= 8.5, 3] >= Level.WARN).any()
+
+
+def test_a_noisy_encoder_raises_one_alarm_that_ends_after_the_noise_not_a_new_one_at_its_end():
+    """Noise of 6 deg on joint 2's encoder from 3 to 6 s (jumps back and forth every sample): the alarm is raised
+    during it and held until the noise has stopped for STEP_JUMP_HOLD_S; the last jump, back to the truth, starts no
+    alarm of its own."""
+    from armpose_ros.monitor import STEP_JUMP_HOLD_S
+
+    ts = np.arange(0.0, 10.0, DT)
+    for seed in range(8):  # the noise's last sample decides how the old rules read its end: several
+        rng = np.random.default_rng(seed)
+        noise = np.where((ts >= 3.0) & (ts < 6.0), rng.normal(0.0, 6.0, ts.size), 0.0)
+        mon = step_monitor(warn_deg=(40.0,) * 6, error_deg=(50.0,) * 6, step_jump_warn=True)
+        lv = []
+        for k, t in enumerate(ts):
+            enc = motion(t)
+            enc[1] += np.radians(noise[k])
+            jump = np.zeros(6)
+            jump[1] = np.radians(noise[k] - (noise[k - 1] if k else 0.0))
+            lv.append([r.level for r in mon.update(t, biased(t), np.ones(6), enc, jump)])
+        lv = np.array(lv)
+        raised = lv[:, 1] >= Level.WARN
+        assert raised[(ts >= 3.0) & (ts < 3.2)].any()
+        onsets = ts[1:][raised[1:] & ~raised[:-1]]
+        assert onsets.size >= 1 and (onsets < 6.0).all(), (seed, onsets)  # none at or after the noise's end
+        assert (~raised[ts >= 6.0 + STEP_JUMP_HOLD_S + 1.5]).all()  # and it does end
+        assert (np.delete(lv, 1, axis=1) == Level.OK).all()

@@ -52,6 +52,9 @@ class DashboardNode(Node):
         self.server = DashboardServer(self.state, str(p["host"]), int(p["port"]), token, float(p["max_fps"]))
         self.url = self.server.start()
         self._jpeg_quality = int(min(100, max(1, int(p["jpeg_quality"]))))
+        self._scale = float(p["live_view_scale"])
+        if not 0.05 <= self._scale <= 1.0:
+            raise ValueError(f"live_view_scale must be in [0.05, 1], not {self._scale}")
         self._frame_period = 1.0 / float(p["max_fps"]) if float(p["max_fps"]) > 0 else 0.1
         self._last_frame = -1e9
         self.frames_encoded = 0
@@ -83,6 +86,8 @@ class DashboardNode(Node):
         except ImageDecodeError as e:
             self.get_logger().warning(f"live view: image not shown: {e}", throttle_duration_sec=5.0)
             return
+        if self._scale < 1.0:
+            rgb = cv2.resize(rgb, None, fx=self._scale, fy=self._scale, interpolation=cv2.INTER_AREA)
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                 [cv2.IMWRITE_JPEG_QUALITY, self._jpeg_quality])
         if ok:
@@ -117,7 +122,7 @@ def main(args=None) -> int:
               flush=True)
         executor.add_node(node)
         executor.spin()
-    except (BindError, OSError) as e:
+    except (BindError, OSError, ValueError) as e:
         print(f"armpose dashboard: cannot start: {e}", file=sys.stderr, flush=True)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):

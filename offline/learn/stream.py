@@ -292,11 +292,27 @@ def load_start(out: Path, init: Path | None, resume: bool):
     last = out / "last.pt"
     if resume and last.is_file():
         return torch.load(last, weights_only=False), True
+    if init is not None and Path(init).suffix == ".onnx" and Path(init).is_file():
+        return onnx_start(Path(init)), False
     if init is not None and Path(init).is_file():
         return torch.load(init, weights_only=False), False
     if init is not None:
         raise FileNotFoundError(f"{init} not found: the campaign's checkpoint, or pass --init none to start afresh")
     return None, False
+
+
+def onnx_start(model: Path, campaign: Path = CAMPAIGN / "kr6r900sixx.pt") -> dict:
+    """A start from an exported model (the shipped one: no checkpoint of it was kept): its network config from
+    its metadata, its weights loaded once the network is built (``"onnx"``), and the campaign's counters, so the
+    run renders from the campaign's next seed on (no run trains on another's renders)."""
+    from armpose_ros.metadata import ModelMetadata
+
+    md = ModelMetadata.load(model.with_suffix(".json"))
+    net = (md.extra or {}).get("training", {}).get("net")
+    if not net:
+        raise ValueError(f"{model.with_suffix('.json')} says nothing of the network it holds (extra.training.net)")
+    c = torch.load(campaign, weights_only=False)["counters"] if campaign.is_file() else {}
+    return {"cfg": net, "onnx": str(model), "counters": {**asdict(Counters()), "next_seed": c.get("next_seed", 0)}}
 
 
 def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "kr6r900sixx.pt",
@@ -322,7 +338,13 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
     if net_cfg.twin_head:
         raise ValueError("the streamed training has no twin labels yet: train the twin head with offline.learn.train")
     net = build_network(net_cfg, lift_geometry(info, kin.T_V, vtgt))
-    if state:
+    if state and "onnx" in state:
+        from offline.learn.warmstart import net_from_onnx, restore_batch_statistics
+
+        net.load_state_dict(net_from_onnx(Path(state["onnx"]), net_cfg, template=net.state_dict()).state_dict())
+        restore_batch_statistics(net, normalize(to_input(vimg_t[:256])))
+        log(f"network from {state['onnx']} (folded BatchNorms restored on 256 validation renders)")
+    elif state:
         net.load_state_dict(state["net"])
     net = net.to(device, memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -486,7 +508,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="run folder: log.csv, last.pt, <name>.pt, stream/")
     p.add_argument("--init", default=str(CAMPAIGN / "kr6r900sixx.pt"),
-                   help="checkpoint to start from (default: the campaign's last); 'none': from scratch")
+                   help="checkpoint to start from (default: the campaign's last), or an exported model (.onnx with "
+                        "its .json: its weights, unfolded); 'none': from scratch")
     p.add_argument("--resume", action="store_true", help="continue this run's last.pt (same schedule)")
     p.add_argument("--export", type=Path, default=None, metavar="DIR",
                    help="only export the run's <name>.pt as ONNX (+ metadata, fovea) into DIR")
