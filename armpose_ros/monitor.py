@@ -424,8 +424,9 @@ class _Step:
                 # same test would hide an offset of the camera's own error's sign)
                 pre = rs[(ts < tj) & (ts >= tj - cfg.step_persistence_s)]  # just before the encoder's jump
                 pre = float(np.median(pre)) if pre.size else b0
+                far = error if error < np.radians(STEP_OFF) else 2 * warn
                 back = (alarmed and abs(pre) - abs(m) >= cfg.clear_fraction * abs(jmp)) or \
-                    (abs(pre) >= min(error, 2 * warn) and abs(pre) - abs(m) >= 0.5 * abs(jmp))
+                    (abs(pre) >= far and abs(pre) - abs(m) >= 0.5 * abs(jmp))
                 if jmp * float(wrap_angle(m - b0)) < 0 and not back:
                     size = max(self.value, abs(float(wrap_angle(m - pre))))  # also across the encoder's jump
                     if size >= error and abs(jmp) >= cfg.step_encoder_fraction * error:

@@ -88,6 +88,8 @@ def run(args) -> int:
         if args.estimator != "oracle":
             sys.exit("--blank-images only makes sense with --estimator oracle (a harness check)")
         scen = [dict(d, images="blank") for d in scen]
+    if args.remonitor:
+        return remonitor(args, scen, work, out, overrides)
     (work / "plan.json").write_text(json.dumps(scen, indent=1))
     n_faults = sum(len(s["faults"]) for s in scen)
     total = sum(s["duration"] for s in scen)
@@ -175,6 +177,32 @@ def run(args) -> int:
     return 0 if s["pass"] else 1
 
 
+def remonitor(args, scen, work: Path, out: Path, overrides: dict) -> int:
+    """--remonitor: today's monitor (with --params-file's thresholds) on the inputs the last replays recorded,
+    scored as the node's statuses would be (offline.bags.remonitor): seconds, not a replay."""
+    from offline.bags import remonitor as rm
+    from offline.bags.score import summarize, write_report
+
+    if out.resolve() == RESULTS.resolve():
+        sys.exit("--remonitor needs --out: benchmarks/results holds replays through the node")
+    scores = []
+    for d in scen:
+        truth, rec = work / "truth" / d["name"], work / "recordings" / d["name"]
+        try:
+            scores.append(rm.score_bag(truth, rec, overrides, out_dir=out / "report", plots=False))
+        except FileNotFoundError as e:
+            sys.exit(f"--remonitor: {e}")
+    s = summarize(scores, title="Fault detection (the monitor re-run offline on recorded inputs)")
+    s["run"] = {"date": datetime.now(UTC).isoformat(timespec="seconds"), "seed": args.seed, "remonitor": True,
+                "params_file": args.params_file, "overrides": overrides}
+    out.mkdir(parents=True, exist_ok=True)
+    md, js = write_report(s, out, "fault_detection")
+    print(f"{md}\n{js}")
+    for k, v in s["criteria"].items():
+        print(f"  {'PASS' if v['pass'] else 'FAIL'}  {k}")
+    return 0 if s["pass"] else 1
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--faults-per-kind", type=int, default=20)
@@ -200,6 +228,9 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse-bags", action="store_true",
                     help="with --restart: replay the image bags kept by an earlier --keep-bags run (same plan) "
                          "instead of rendering them again")
+    ap.add_argument("--remonitor", action="store_true",
+                    help="no replay: run today's monitor on the inputs the last in-process replays recorded "
+                         "(monitor_inputs.npz) and score it; needs --out")
     ap.add_argument("--quick", action="store_true", help="one 20 s bag with one fault of each kind (smoke test)")
     ap.add_argument("--blank-images", action="store_true", help="grey frames instead of rendering (with --estimator "
                                                                  "oracle: a fast check of the harness)")

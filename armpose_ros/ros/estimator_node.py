@@ -148,6 +148,10 @@ class EstimatorNode(Node):
         self._last_debug = -math.inf  # the last ~/debug_image drawn (time.monotonic())
         self.setup_error = ""
         self.estimator = None
+        # a list: every monitor update's inputs are appended (stamp, estimate, confidence, encoder, jumps, seeded);
+        # offline.bags.remonitor runs the monitor again on them, in seconds instead of a replay
+        self.monitor_inputs: list | None = None
+        self.confidence_tolerance_deg = None
         self.monitor: FaultMonitor | None = None
         self.buffer: EncoderBuffer | None = None
         self.camera: CameraModel | None = None
@@ -270,7 +274,8 @@ class EstimatorNode(Node):
             if names != self.joint_names:
                 raise RuntimeError(f"the estimator's joints {names} differ from the joint_names parameter "
                                    f"{self.joint_names}")
-            cfg = MonitorConfig.from_params(p, confidence_tolerance_deg(estimator))
+            self.confidence_tolerance_deg = confidence_tolerance_deg(estimator)
+            cfg = MonitorConfig.from_params(p, self.confidence_tolerance_deg)
             robot = getattr(estimator, "robot", None)
             # poses a single image is read as either way (the wrist's flip, the shoulder's near-twin): compare the
             # encoder with the nearest one
@@ -500,6 +505,9 @@ class EstimatorNode(Node):
                 before = [(r.level, r.step_event) for r in self.monitor.reports()]
                 self.monitor.update(stamp, np.asarray(est.q, dtype=float), est.confidence, enc, jumps,
                                     seeded=None if seeded is None else seeded.discrepancy)
+                if self.monitor_inputs is not None:  # a harness re-scores the monitor offline from these
+                    self.monitor_inputs.append((stamp, est.q, est.confidence, enc, jumps,
+                                                None if seeded is None else seeded.discrepancy))
                 self._dirty |= [(r.level, r.step_event) for r in self.monitor.reports()] != before
                 self._last_processed_stamp = stamp
         if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0 and self._debug_due():

@@ -225,6 +225,9 @@ def _param_arg(v) -> str:
     return str(v)
 
 
+MONITOR_INPUTS = "monitor_inputs.npz"  # an in-process replay's monitor inputs, beside its recording
+
+
 class Session:
     """``with Session(bag, recording) as s: s.play()`` -- see the module docstring."""
 
@@ -332,6 +335,8 @@ class Session:
                                       parameter_overrides=[Parameter(k, value=v) for k, v in self.params.items()])
             if self.node.setup_error:
                 raise SessionError(f"the estimator node is not running: {self.node.setup_error}")
+            if self.recording is not None:
+                self.node.monitor_inputs = []  # saved beside the recording (offline.bags.remonitor)
             self._spin(self.node, "bagrun_estimator")
         else:
             self._start_process(remaps)
@@ -408,6 +413,10 @@ class Session:
             self.recorder.close()
             res.recorded = dict(self.recorder.counts)
             self._write_session_json(res)
+            if self.node is not None and self.node.monitor_inputs is not None:
+                from offline.bags.remonitor import save_inputs
+
+                save_inputs(self.recording / MONITOR_INPUTS, self.node)
         return res
 
     def _counts_from_diag(self) -> dict:

@@ -472,9 +472,10 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
     return net.eval()
 
 
-def export(out: Path, model_dir: Path, fovea_ckpt: Path = CAMPAIGN / "kr6r900sixx_fovea.pt") -> Path:
+def export(out: Path, model_dir: Path, fovea_ckpt: Path | str = CAMPAIGN / "kr6r900sixx_fovea.pt") -> Path:
     """The run's network as ONNX with the shipped model's metadata (camera, keypoints, viewpoints: the same) and
-    the campaign's fovea; ``extra.training`` says what it trained on (for ``offline.learn.campaign``)."""
+    the campaign's fovea (``fovea_ckpt``; ``"shipped"``: the shipped model's fovea ONNX, copied as it is);
+    ``extra.training`` says what it trained on (for ``offline.learn.campaign``)."""
     from armpose_ros.fovea import FoveaSpec
     from armpose_ros.metadata import ModelMetadata
     from offline.learn.export import export_fovea, export_onnx
@@ -484,6 +485,7 @@ def export(out: Path, model_dir: Path, fovea_ckpt: Path = CAMPAIGN / "kr6r900six
     net = build_network(NetConfig.from_dict(state["cfg"]))
     net.load_state_dict(state["net"])
     md = ModelMetadata.load(SOURCE_ROOT / "models" / "kr6r900sixx.json")
+    shipped_fovea = md.fovea
     md.fovea = None
     if hasattr(md, "calibration"):
         md.calibration = None  # the shipped model's; offline.evaluation.calibrate measures this one's
@@ -492,6 +494,12 @@ def export(out: Path, model_dir: Path, fovea_ckpt: Path = CAMPAIGN / "kr6r900six
                              "seed": f"stream{state['seeds'][0]}-{state['seeds'][1]}",
                              "datagen_config": state["datagen"], "net": state["cfg"],
                              "train_config": {"threads": StreamConfig.threads}, "images_seen": int(c["images_seen"])}}
+    if str(fovea_ckpt) == "shipped":
+        md.fovea = shipped_fovea
+        md.extra["training"]["fovea"] = "shipped"
+        path = export_onnx(net, md, model_dir)
+        shutil.copyfile(SOURCE_ROOT / "models" / shipped_fovea.file, Path(model_dir) / shipped_fovea.file)
+        return path
     path = export_onnx(net, md, model_dir)
     f = torch.load(fovea_ckpt, weights_only=False)
     fnet = FoveaNet(NetConfig.from_dict(f["cfg"]))
@@ -513,6 +521,8 @@ def main(argv=None):
     p.add_argument("--resume", action="store_true", help="continue this run's last.pt (same schedule)")
     p.add_argument("--export", type=Path, default=None, metavar="DIR",
                    help="only export the run's <name>.pt as ONNX (+ metadata, fovea) into DIR")
+    p.add_argument("--fovea", default=str(CAMPAIGN / "kr6r900sixx_fovea.pt"),
+                   help="with --export: the fovea checkpoint, or 'shipped' (the shipped model's fovea, as it is)")
     for k, v in asdict(d).items():
         if k in ("precision",):
             continue
@@ -520,7 +530,7 @@ def main(argv=None):
     p.add_argument("--precision", default="", choices=["", "bf16", "fp32"])
     a = p.parse_args(argv)
     if a.export is not None:
-        print(export(a.out, a.export))
+        print(export(a.out, a.export, a.fovea))
         return
     cfg = StreamConfig(**{k: getattr(a, k) for k in asdict(d)})
     rank, world = init_distributed(cfg.device)

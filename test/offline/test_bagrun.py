@@ -94,3 +94,38 @@ def test_fault_benchmark_takes_a_candidate_parameters_file_and_refuses_a_wrong_o
         fd.params_file_overrides(other)
     with pytest.raises(SystemExit, match="needs --out"):
         fd.main(["--params-file", str(quiet), "--estimator", "model"])
+
+
+def test_the_monitor_rerun_offline_on_recorded_inputs_scores_as_the_node_did(tmp_path):
+    """--remonitor: the quick bag replayed once through the node (oracle estimator), then today's monitor on the
+    inputs the replay recorded: the same faults found, at about the same times, and the same false alarms; a
+    candidate threshold set changes what it finds."""
+    import numpy as np
+
+    fd = load_fault_benchmark()
+    work, node_out, offline_out = tmp_path / "work", tmp_path / "node", tmp_path / "offline"
+    common = ["--quick", "--estimator", "oracle", "--work", str(work)]
+    fd.main([*common, "--out", str(node_out)])
+    assert (work / "recordings" / "fd_quick" / "monitor_inputs.npz").is_file()
+    fd.main([*common, "--remonitor", "--out", str(offline_out)])
+    node = json.loads((node_out / "fault_detection.json").read_text())
+    offline = json.loads((offline_out / "fault_detection.json").read_text())
+    assert offline["run"]["remonitor"] is True
+    assert [f["detected"] for f in offline["faults"]] == [f["detected"] for f in node["faults"]]
+    assert any(f["detected"] for f in node["faults"])
+    for a, b in zip(node["faults"], offline["faults"], strict=True):
+        if a["detected"]:
+            assert abs(a["delay_s"] - b["delay_s"]) < 0.6, (a, b)  # per frame, against the node's publishing
+    assert offline["false_alarms"]["error"] == node["false_alarms"]["error"]
+    deaf = tmp_path / "deaf.yaml"  # thresholds nothing exceeds, the step and evidence checks off
+    deaf.write_text("armpose_estimator:\n  ros__parameters:\n    warn_threshold_deg: [170, 170, 170, 170, 170, 170]\n"
+                    "    error_threshold_deg: [175, 175, 175, 175, 175, 175]\n"
+                    "    step_warn_threshold_deg: [180, 180, 180, 180, 180, 180]\n"
+                    "    step_error_threshold_deg: [180, 180, 180, 180, 180, 180]\n"
+                    "    step_jump_warn: false\n"
+                    "    evidence_short_warn_deg: [180, 180, 180, 180, 180, 180]\n"
+                    "    evidence_long_warn_deg: [180, 180, 180, 180, 180, 180]\n")
+    fd.main([*common, "--remonitor", "--params-file", str(deaf), "--out", str(tmp_path / "deaf")])
+    quiet = json.loads((tmp_path / "deaf" / "fault_detection.json").read_text())
+    found = [f["detected"] for f in quiet["faults"] if f["kind"] != "dropout"]
+    assert not any(found) and np.isfinite(quiet["total_duration_min"])

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import shutil
 import subprocess
@@ -70,6 +71,22 @@ def test_stream_trains_on_fresh_chunks_resumes_and_exports(tmp_path):
     run = lambda s: s.run(None, {s.get_inputs()[0].name: x})[0]  # noqa: E731
     assert run(sess).shape == run(ref).shape
     assert (model_dir / "kr6r900sixx_fovea.onnx").is_file()
+    # a run from the shipped model (no checkpoint of it exists: its ONNX file, unfolded), exported with its fovea
+    out3, model3 = tmp_path / "run3", tmp_path / "models3"
+    _run(["--out", str(out3), "--val-dir", str(val), "--init", str(SOURCE_ROOT / "models" / "kr6r900sixx.onnx"),
+          "--max-steps", "2", *TINY, "--lr", "1e-7"], tmp_path)
+    assert torch.load(out3 / "kr6r900sixx.pt", weights_only=False)["seeds"][0] >= \
+        torch.load(CAMPAIGN, weights_only=False)["counters"]["next_seed"]  # the campaign's seeds go on
+    _run(["--out", str(out3), "--export", str(model3), "--fovea", "shipped"], tmp_path)
+    x = np.random.default_rng(0).random((1, 3, 128, 128), dtype=np.float32)
+    got, want = run(ort.InferenceSession(str(model3 / "kr6r900sixx.onnx"))), run(ref)
+    # metres: the shipped network after two steps at lr 1e-7 (its BatchNorms' running statistics moved with the
+    # batches', on 16 renders here); the campaign's network is another one
+    d_shipped, d_campaign = (float(np.linalg.norm(a - want, axis=-1).mean()) for a in (got, run(sess)))
+    assert d_shipped < 0.05 and d_shipped < 0.3 * d_campaign, (d_shipped, d_campaign)
+    shipped_fovea = SOURCE_ROOT / "models" / "kr6r900sixx_fovea.onnx"
+    assert (model3 / "kr6r900sixx_fovea.onnx").read_bytes() == shipped_fovea.read_bytes()
+    assert json.loads((model3 / "kr6r900sixx.json").read_text())["fovea"]["file"] == "kr6r900sixx_fovea.onnx"
 
 
 @pytest.mark.skipif(shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists(),
