@@ -94,13 +94,15 @@ def markdown(res: dict) -> str:
             ("processing rate (Hz)", a["processing_rate_hz"], b["processing_rate_hz"]),
             ("frames dropped while busy", a["dropped_busy"], b["dropped_busy"])]
     br = res["browser"]
+    dp = res["settings"].get("dashboard_parameters", {})
     lines = ["# Estimator latency with the dashboard", "",
              f"{res['settings']['frames']} frames of 640x480 rgb8 at {res['settings']['rate_hz']:g} Hz "
              f"({res['settings']['images']}), model `{res['model']}`, the node's default parameters; "
              f"{res['machine']['cpus']} CPUs ({res['machine']['cpu']}); {res['date']}. "
              "Without: the estimator alone. With: the dashboard in its own process (subscribed to ~/debug_image, so "
-             "the estimator draws its overlay, at most debug_image_max_hz) and headless Chromium on the same "
-             "machine showing the page "
+             "the estimator draws its overlay, at most debug_image_max_hz; dashboard parameters: "
+             f"{', '.join(f'{k} {v}' for k, v in dp.items()) or 'defaults'}"
+             ") and headless Chromium on the same machine showing the page "
              f"(it received {br.get('frames', '?')} live-view frames and {br.get('state_updates', '?')} state "
              "updates).", "",
              "| | without | with dashboard + browser | change |", "|---|---:|---:|---:|"]
@@ -133,6 +135,8 @@ def main(argv=None) -> None:
     ap.add_argument("--rate", type=float, default=30.0)
     ap.add_argument("--images", default="rendered", help="as node_latency.py's --images")
     ap.add_argument("--out", default=None, help="output folder (default benchmarks/results)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a dashboard parameter for the second run (e.g. max_fps=5); default: the node's defaults")
     ap.add_argument("--browser", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--seconds", type=float, default=60.0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -153,7 +157,8 @@ def main(argv=None) -> None:
     cpu = {"without": {"estimator_and_publisher": (self_cpu_s() - c0) / (time.monotonic() - w0)}}
     print("dashboard_latency: run 2, with the dashboard and a browser", flush=True)
     run_s = (a.frames + a.warmup) / a.rate + 40
-    with DashboardChild(port=0) as dash:
+    dash_params = dict(kv.split("=", 1) for kv in a.set)
+    with DashboardChild(port=0, params=dash_params) as dash:
         b0, bw = children_cpu_s(), time.monotonic()
         browser = subprocess.Popen([sys.executable, __file__, "--browser", dash.url, "--seconds", str(run_s)],
                                    stdout=subprocess.PIPE, text=True)
@@ -169,7 +174,8 @@ def main(argv=None) -> None:
     p0, p1 = without["end_to_end_ms"]["p50"], with_dash["end_to_end_ms"]["p50"]
     res = {"benchmark": "dashboard_latency", "date": datetime.now(UTC).isoformat(timespec="seconds"),
            "model": without["model"]["name"], "machine": without["machine"],
-           "settings": {"frames": a.frames, "warmup": a.warmup, "rate_hz": a.rate, "images": a.images},
+           "settings": {"frames": a.frames, "warmup": a.warmup, "rate_hz": a.rate, "images": a.images,
+                        "dashboard_parameters": dash_params},
            "without": summary(without), "with_dashboard": summary(with_dash), "browser": seen,
            "cpu_cores": cpu,  # CPU time / wall time of each process during its run (1.0: one core busy)
            "criterion": {"limit": LIMIT, "p50_change": (p1 - p0) / p0, "met": bool(p1 <= (1 + LIMIT) * p0)}}

@@ -240,6 +240,7 @@ def test_the_node_refuses_a_non_loopback_host_without_a_token_at_start_up(ros_en
 
 def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
     import aiohttp
+    import cv2
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.executors import SingleThreadedExecutor
@@ -286,6 +287,8 @@ def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
                 if m.type == aiohttp.WSMsgType.BINARY:
                     frames += 1
                     assert m.data[:2] == b"\xff\xd8"  # JPEG
+                    shape = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR).shape
+                    assert shape[:2] == (24, 32), shape  # live_view_scale 0.5 of the 64x48 image
                 else:
                     d = json.loads(m.data)
                     if d["type"] == "state" and d["joints"]:
