@@ -21,6 +21,7 @@ and ``--export DIR`` writes the ONNX model with the shipped model's metadata and
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import queue
@@ -37,7 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from armpose_ros.paths import SOURCE_ROOT
-from offline.learn.network import NetConfig, build_network, count_parameters
+from offline.learn.network import FoveaNet, NetConfig, build_network, count_parameters
 from offline.learn.train import (
     Schedule,
     augment,
@@ -59,6 +60,7 @@ from offline.learn.train import (
 
 CAMPAIGN = SOURCE_ROOT / "models" / "campaign"
 FIRST_SEED = 20_000  # chunk seeds start here when the checkpoint names none (runs c1 and before used 0-101)
+FOVEA_FIRST_SEED = 30_000_000  # the fovea stage's chunk seeds: a range of their own
 
 
 @dataclass
@@ -83,11 +85,27 @@ class StreamConfig:
     val_dir: str = ""  # where the validation renders are kept (default: data/stream_val/seed_<val_seed>_<count>)
     max_steps: int = 0  # > 0: stop after this many steps (tests)
     seed: int = 0
+    stage: str = "first"  # "first": the perspective generator; "fovea": the wrist fovea's network
+    fovea_size: int = 0  # the fovea's pixels a side (0: the start's, else the shipped 96)
+    fovea_half_width_m: float = 0.0  # its half width at the anchor (0: the start's, else the shipped 0.32 m)
 
 
-def datagen_overrides(cfg: StreamConfig) -> dict:
-    """The renders the first stage trains on: the shipped data's (supersampled 2x) with cast shadows."""
+def fovea_spec(cfg: StreamConfig, start: dict | None = None):
+    """The fovea a fovea-stage run trains for: ``--fovea-size`` / ``--fovea-half-width-m`` over the start's."""
+    from armpose_ros.fovea import FoveaSpec
+
+    base = FoveaSpec.from_dict(start["fovea"]) if start and start.get("fovea") else FoveaSpec()
+    return FoveaSpec(cfg.fovea_size or base.size, cfg.fovea_half_width_m or base.half_width_m, base.links)
+
+
+def datagen_overrides(cfg: StreamConfig, spec=None) -> dict:
+    """The renders a stage trains on: the shipped data's (supersampled 2x) with cast shadows; for the fovea
+    (``spec``), the fovea's view itself at its size, with the shipped fovea data's occluders."""
     over = {"render": {"tool": "gripper", "supersample": 2}}
+    if cfg.stage == "fovea":
+        over["render"].update({"width": spec.size, "height": spec.size})
+        over["fovea"] = {"enabled": True, "size": spec.size, "half_width_m": spec.half_width_m}
+        over["distractors"] = {"occluder_prob": 0.3}
     if cfg.shadow_prob > 0:
         over["lights"] = {"shadow_prob": cfg.shadow_prob, "shadow_size": 256}
     return over
@@ -113,15 +131,16 @@ def render(out: Path, count: int, seed: int, overrides: dict, nice: int = 0) -> 
 class Renderer:
     """Chunks of fresh renders, one after another in a background thread, ``ahead`` of the trainer."""
 
-    def __init__(self, root: Path, cfg: StreamConfig, first_seed: int):
+    def __init__(self, root: Path, cfg: StreamConfig, first_seed: int, overrides: dict | None = None):
         self.root, self.cfg, self.next_seed = root, cfg, first_seed
+        self.overrides = overrides or datagen_overrides(cfg)
         self.ready: queue.Queue = queue.Queue(maxsize=max(1, cfg.ahead))
         self.rendered, self.error, self._stop = 0, None, threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
         self.thread.start()
 
     def _loop(self):
-        over = datagen_overrides(self.cfg)
+        over = self.overrides
         while not self._stop.is_set():
             seed, self.next_seed = self.next_seed, self.next_seed + 1
             try:
@@ -221,6 +240,44 @@ class _Kinematics:
         return Chunk(seed, torch.from_numpy(images), torch.from_numpy(tgt), torch.from_numpy(uv))
 
 
+class _FoveaKinematics:
+    """The fovea stage's: its keypoints (those on the fovea's links) and targets (fovea pixel and depth offset)."""
+
+    def __init__(self, info: dict):
+        from armpose_ros.camera import CameraModel
+        from offline.learn.train_fovea import fovea_net_config, fovea_points
+
+        self.spec, self.model, self.sel, self.P_initial, self.labels = fovea_points(info, None)
+        self.camera = CameraModel.from_dict(info["camera"], source="the stream's validation manifest")
+        self.net_cfg = fovea_net_config(self.spec, len(self.sel))
+
+    def arrays(self, folder: Path):
+        from offline.learn.train_fovea import fovea_targets
+        from offline.sim.dataset import SyntheticDataset
+
+        images, q, _info = load_training_arrays(folder)
+        lab = SyntheticDataset(folder).labels()
+        tgt = fovea_targets(self.model, self.P_initial, self.labels, q, lab["fovea_R"], lab["fovea_z0"],
+                            self.camera, self.spec)
+        return images, tgt, lab["fovea_R"].astype(np.float32), lab["fovea_z0"].astype(np.float32)
+
+    def load(self, seed: int, folder: Path) -> Chunk:
+        images, tgt, _R, _z0 = self.arrays(folder)
+        t = torch.from_numpy(tgt)
+        return Chunk(seed, torch.from_numpy(images), t, t[..., :2].contiguous())
+
+
+def _load_matching(net, state: dict, log) -> None:
+    """The start's weights where their shapes fit ``net``; a fovea of another size keeps its encoder and
+    pyramid and starts its coordinate head afresh (the head's shapes follow the input size)."""
+    own = net.state_dict()
+    fit = {k: v for k, v in state.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    fresh = sorted({k.rsplit(".", 1)[0] for k in own if k not in fit})
+    net.load_state_dict(fit, strict=False)
+    if fresh:
+        log(f"new (shapes changed): {', '.join(fresh)}")
+
+
 class _WithLogits(torch.nn.Module):
     """The network's training forward (clouds and head logits) as ``forward``, so that DDP hooks it."""
 
@@ -286,14 +343,14 @@ def init_distributed(device: str):
     return dist.get_rank(), dist.get_world_size()
 
 
-def load_start(out: Path, init: Path | None, resume: bool):
+def load_start(out: Path, init: Path | None, resume: bool, stage: str = "first"):
     """(state to load, is it a resume of this run's last.pt): this run's ``last.pt`` with ``--resume``, else the
     campaign's checkpoint (``--init``), else None (a network from scratch)."""
     last = out / "last.pt"
     if resume and last.is_file():
         return torch.load(last, weights_only=False), True
     if init is not None and Path(init).suffix == ".onnx" and Path(init).is_file():
-        return onnx_start(Path(init)), False
+        return onnx_start(Path(init), stage=stage), False
     if init is not None and Path(init).is_file():
         return torch.load(init, weights_only=False), False
     if init is not None:
@@ -301,17 +358,29 @@ def load_start(out: Path, init: Path | None, resume: bool):
     return None, False
 
 
-def onnx_start(model: Path, campaign: Path = CAMPAIGN / "kr6r900sixx.pt") -> dict:
+def onnx_start(model: Path, campaign: Path = CAMPAIGN / "kr6r900sixx.pt", stage: str = "first") -> dict:
     """A start from an exported model (the shipped one: no checkpoint of it was kept): its network config from
     its metadata, its weights loaded once the network is built (``"onnx"``), and the campaign's counters, so the
-    run renders from the campaign's next seed on (no run trains on another's renders)."""
+    run renders from the campaign's next seed on (no run trains on another's renders).  ``stage`` "fovea": the
+    model's wrist fovea (``model`` is the main ONNX file or its ``_fovea.onnx``), with its spec and keypoints."""
     from armpose_ros.metadata import ModelMetadata
 
-    md = ModelMetadata.load(model.with_suffix(".json"))
-    net = (md.extra or {}).get("training", {}).get("net")
+    main = model.with_name(model.name.replace("_fovea.onnx", ".onnx"))
+    md = ModelMetadata.load(main.with_suffix(".json"))
+    training = (md.extra or {}).get("training", {})
+    if stage == "fovea" and campaign == CAMPAIGN / "kr6r900sixx.pt":
+        campaign = CAMPAIGN / "kr6r900sixx_fovea.pt"  # the fovea's seeds are a range of their own
+    c = torch.load(campaign, weights_only=False).get("counters", {}) if campaign.is_file() else {}
+    if stage == "fovea":
+        net = (training.get("fovea") or {}).get("net")
+        if md.fovea is None or not net:
+            raise ValueError(f"{main.with_suffix('.json')} names no fovea with its network (extra.training.fovea.net)")
+        return {"cfg": net, "onnx": str(main.with_name(md.fovea.file)), "fovea": md.fovea.spec.to_dict(),
+                "keypoint_index": list(md.fovea.keypoint_index),
+                "counters": {**asdict(Counters()), "next_seed": c.get("next_seed", FOVEA_FIRST_SEED)}}
+    net = training.get("net")
     if not net:
-        raise ValueError(f"{model.with_suffix('.json')} says nothing of the network it holds (extra.training.net)")
-    c = torch.load(campaign, weights_only=False)["counters"] if campaign.is_file() else {}
+        raise ValueError(f"{main.with_suffix('.json')} says nothing of the network it holds (extra.training.net)")
     return {"cfg": net, "onnx": str(model), "counters": {**asdict(Counters()), "next_seed": c.get("next_seed", 0)}}
 
 
@@ -323,32 +392,53 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device(cfg.device)
     precision = cfg.precision or (default_precision() if device.type == "cpu" else "bf16")
-    state, resuming = load_start(out, init, resume)
-    vdir = Path(cfg.val_dir or SOURCE_ROOT / "data" / "stream_val" / f"seed_{cfg.val_seed}_{cfg.val_count}")
+    fovea = cfg.stage == "fovea"
+    if cfg.stage not in ("first", "fovea"):
+        raise ValueError(f"--stage {cfg.stage!r}: 'first' or 'fovea'")
+    state, resuming = load_start(out, init, resume, cfg.stage)
+    spec = fovea_spec(cfg, state) if fovea else None
+    name = f"seed_{cfg.val_seed}_{cfg.val_count}" + (f"_fovea{spec.size}_{spec.half_width_m:g}" if fovea else "")
+    vdir = Path(cfg.val_dir or SOURCE_ROOT / "data" / "stream_val" / name)
     if rank == 0 and not (vdir / "manifest.json").is_file():
         log(f"rendering the run's validation set ({cfg.val_count} images, seed {cfg.val_seed})")
-        render(vdir, cfg.val_count, cfg.val_seed, datagen_overrides(cfg))
+        render(vdir, cfg.val_count, cfg.val_seed, datagen_overrides(cfg, spec))
     if world > 1:
         _dist().barrier()
     vimg, vq, info = load_training_arrays(vdir)
-    kin = _Kinematics(info)
-    vtgt = compute_targets(kin.model, kin.T_V, kin.P_initial, kin.labels, vq)
+    if fovea:
+        kin = _FoveaKinematics(info)
+        _, vtgt, vR, vz0 = kin.arrays(vdir)
+        vR_t, vz0_t = torch.from_numpy(vR), torch.from_numpy(vz0)
+    else:
+        kin = _Kinematics(info)
+        vtgt = compute_targets(kin.model, kin.T_V, kin.P_initial, kin.labels, vq)
     vimg_t, vtgt_t = torch.from_numpy(vimg), torch.from_numpy(vtgt)
     net_cfg = NetConfig.from_dict(state["cfg"]) if state else kin.net_cfg
+    if fovea and net_cfg.input_size != spec.size:
+        net_cfg = NetConfig.from_dict({**net_cfg.to_dict(), "input_size": spec.size})
     if net_cfg.twin_head:
         raise ValueError("the streamed training has no twin labels yet: train the twin head with offline.learn.train")
-    net = build_network(net_cfg, lift_geometry(info, kin.T_V, vtgt))
+    if fovea:
+        net = FoveaNet(net_cfg)
+    else:
+        net = build_network(net_cfg, lift_geometry(info, kin.T_V, vtgt))
     if state and "onnx" in state:
         from offline.learn.warmstart import net_from_onnx, restore_batch_statistics
 
-        net.load_state_dict(net_from_onnx(Path(state["onnx"]), net_cfg, template=net.state_dict()).state_dict())
+        start_cfg = NetConfig.from_dict(state["cfg"])
+        src = net_from_onnx(Path(state["onnx"]), start_cfg, template=None if fovea else net.state_dict(),
+                            build=FoveaNet if fovea else build_network)
+        _load_matching(net, src.state_dict(), log)
         restore_batch_statistics(net, normalize(to_input(vimg_t[:256])))
         log(f"network from {state['onnx']} (folded BatchNorms restored on 256 validation renders)")
+    elif state and fovea:
+        _load_matching(net, state["net"], log)
     elif state:
         net.load_state_dict(state["net"])
     net = net.to(device, memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    counters = Counters(**state["counters"]) if state and "counters" in state else Counters()
+    counters = Counters(**state["counters"]) if state and "counters" in state else \
+        Counters(next_seed=FOVEA_FIRST_SEED if fovea else FIRST_SEED)
     elapsed0, best, row_no = 0.0, float("inf"), 0
     if resuming:
         opt.load_state_dict(state["opt"])
@@ -365,7 +455,7 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
     budget_s = cfg.hours * 3600.0
     pool = Pool(cfg, cfg.seed * 1000 + rank + 7919 * row_no)
     g = torch.Generator().manual_seed(cfg.seed + 31 * rank + row_no)
-    renderer = Renderer(out / "stream", cfg, counters.next_seed) if rank == 0 else None
+    renderer = Renderer(out / "stream", cfg, counters.next_seed, datagen_overrides(cfg, spec)) if rank == 0 else None
     log(f"{count_parameters(net) / 1e6:.2f} M parameters, {precision}, {world} process(es) on {device}; "
         f"chunks of {cfg.chunk}, at most {cfg.max_uses:g} uses an image, {cfg.hours:g} h")
     csv_path = out / "log.csv"
@@ -373,6 +463,8 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
     t_row, trained_row, loss_row, steps_row, train_s_row = time.time(), 0, 0.0, 0, 0.0
     rendered_at_row, step = (renderer.rendered if renderer else 0), 0
     seeds_used = []
+    # what export_fovea needs of a fovea checkpoint: its spec and keypoints (indices into the model's)
+    fovea_extra = {"fovea": spec.to_dict(), "keypoint_index": [int(i) for i in kin.sel]} if fovea else {}
 
     def next_chunk(block: bool):
         """rank 0 decides: (seed, folder) or None; every rank loads the same folder."""
@@ -392,7 +484,14 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
         done = frac >= 1.0 or (cfg.max_steps and step >= cfg.max_steps)
         due = time.time() - t_row >= cfg.eval_minutes * 60 or done
         if due and steps_row and rank == 0:
-            val_mm = validate(net, vimg_t, vtgt_t, device, precision) * 1000
+            if fovea:
+                from offline.learn.train_fovea import validate as validate_fovea
+
+                vnet = net if device.type == "cpu" else copy.deepcopy(net).cpu()  # its validation is on the CPU
+                val_mm = validate_fovea(vnet, vimg_t, vtgt_t, vR_t, vz0_t, spec,
+                                        precision=precision if device.type == "cpu" else None)["val_error_mm"]
+            else:
+                val_mm = validate(net, vimg_t, vtgt_t, device, precision) * 1000
             row_no += 1
             now = time.time()
             hours_row = (now - t_row) / 3600
@@ -412,7 +511,7 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
                 f"{row['trained_per_h']:.0f} img/h trained, {row['rendered_per_h']:.0f} img/h rendered, "
                 f"{counters.images_seen} seen of {counters.distinct_images} distinct")
             counters.next_seed = renderer.next_seed - renderer.ready.qsize() if renderer else counters.next_seed
-            extra = {"cfg": net_cfg.to_dict(), "counters": asdict(counters), "stream": asdict(cfg)}
+            extra = {"cfg": net_cfg.to_dict(), "counters": asdict(counters), "stream": asdict(cfg), **fovea_extra}
             if improved:
                 torch.save({"net": net.state_dict(), **extra}, out / "best.pt")
             torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "elapsed_s": now - t_start,
@@ -442,8 +541,14 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
         with autocast(precision) if device.type == "cpu" else torch.autocast("cuda", dtype=torch.bfloat16):
             pred, logits = step_net(normalize(x).to(device, memory_format=torch.channels_last))
         y, uv = y.to(device), uv.to(device)
-        loss = point_loss(pred.float(), y)
-        if w_hm > 0:
+        if fovea:  # as offline.learn.train_fovea: the pixels' cross-entropies and the depth offset's smooth L1 (cm)
+            from offline.learn.train_fovea import DEPTH_WEIGHT
+
+            loss = net.heatmap_loss(tuple(t.float() for t in logits), uv) + DEPTH_WEIGHT * F.smooth_l1_loss(
+                pred[..., 2].float() * 100, y[..., 2] * 100, beta=0.5)
+        else:
+            loss = point_loss(pred.float(), y)
+        if w_hm > 0 and not fovea:
             loss = loss + w_hm * net.heatmap_loss(tuple(t.float() for t in logits), uv)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -464,11 +569,12 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
         renderer.stop()
         counters.next_seed = renderer.next_seed  # a chunk rendered ahead and unused is skipped, never reused
     if rank == 0:
+        final = out / ("kr6r900sixx_fovea.pt" if fovea else "kr6r900sixx.pt")
         torch.save({"net": net.state_dict(), "cfg": net_cfg.to_dict(), "counters": asdict(counters),
                     "seeds": [min(seeds_used, default=0), max(seeds_used, default=0)],
-                    "datagen": datagen_overrides(cfg)}, out / "kr6r900sixx.pt")
+                    "datagen": datagen_overrides(cfg, spec), **fovea_extra}, final)
         log(f"done: {counters.images_seen} images trained on, {counters.distinct_images} distinct, best val "
-            f"{best:.1f} mm; {out / 'kr6r900sixx.pt'}")
+            f"{best:.1f} mm; {final}")
     return net.eval()
 
 
@@ -515,9 +621,10 @@ def main(argv=None):
     d = StreamConfig()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="run folder: log.csv, last.pt, <name>.pt, stream/")
-    p.add_argument("--init", default=str(CAMPAIGN / "kr6r900sixx.pt"),
-                   help="checkpoint to start from (default: the campaign's last), or an exported model (.onnx with "
-                        "its .json: its weights, unfolded); 'none': from scratch")
+    p.add_argument("--init", default=None,
+                   help="checkpoint to start from (default: the campaign's last of the stage: models/campaign/"
+                        "kr6r900sixx.pt, or kr6r900sixx_fovea.pt with --stage fovea), or an exported model (.onnx "
+                        "with its .json: its weights, unfolded; the fovea's with --stage fovea); 'none': from scratch")
     p.add_argument("--resume", action="store_true", help="continue this run's last.pt (same schedule)")
     p.add_argument("--export", type=Path, default=None, metavar="DIR",
                    help="only export the run's <name>.pt as ONNX (+ metadata, fovea) into DIR")
@@ -536,7 +643,8 @@ def main(argv=None):
     rank, world = init_distributed(cfg.device)
     if cfg.device.startswith("cuda") and world > 1:
         cfg.device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}"
-    init = None if a.init == "none" else Path(a.init)
+    default_init = CAMPAIGN / ("kr6r900sixx_fovea.pt" if cfg.stage == "fovea" else "kr6r900sixx.pt")
+    init = None if a.init == "none" else Path(a.init) if a.init else default_init
     train_stream(a.out, cfg, init, a.resume, rank=rank, world=world,
                  log=print if rank == 0 else (lambda *_: None))
     if world > 1:

@@ -60,7 +60,7 @@ def _module_path(node_name: str) -> str:
     return ".".join(segs)
 
 
-def net_from_onnx(path: Path, cfg: NetConfig, template: dict | None = None) -> nn.Module:
+def net_from_onnx(path: Path, cfg: NetConfig, template: dict | None = None, build=build_network) -> nn.Module:
     """The ``cfg`` network holding the weights of the ONNX first stage at ``path`` (BatchNorms as identities
     over the folded convolutions: equal outputs in eval mode; see :func:`restore_batch_statistics`).
 
@@ -70,7 +70,7 @@ def net_from_onnx(path: Path, cfg: NetConfig, template: dict | None = None) -> n
     """
     model = onnx.load(str(path))
     W = _inits(model)
-    net = build_network(cfg)
+    net = build(cfg)  # the first stage (build_network) or the wrist fovea (FoveaNet)
     if template is not None:
         net.load_state_dict(template)
     sd = {k: v.clone() for k, v in net.state_dict().items()}
@@ -99,19 +99,26 @@ def net_from_onnx(path: Path, cfg: NetConfig, template: dict | None = None) -> n
         elif b is not None:
             sd[f"{name}.bias"] = b
         done.add(name)
-    _unfold_head(model, W, cfg, sd)
-    for lin in ("out_x", "out_y", "out_z"):
-        mm = next(n for n in model.graph.node if n.op_type == "MatMul" and n.name == f"/{lin}/MatMul")
+    linears = ["out_x", "out_y", "out_z"]
+    if "keypoint_maps_Conv_A" in W:
+        _unfold_head(model, W, cfg, sd)
+        done.add("keypoint_maps")
+    else:  # not folded (the rewrite saved too little): the maps were a Conv above, the Linear is a MatMul
+        linears.insert(0, "mlp.0")
+    for lin in linears:
+        scope = "/" + "/".join(lin.split(".")[:1] + [lin]) if "." in lin else f"/{lin}"  # /mlp/mlp.0, /out_x
+        mm = next(n for n in model.graph.node if n.op_type == "MatMul" and n.name == f"{scope}/MatMul")
         sd[f"{lin}.weight"] = torch.from_numpy(W[mm.input[1]].T.copy())
         sd[f"{lin}.bias"] = torch.from_numpy(W[f"{lin}.bias"].copy())
     for k in ("mlp.1.weight", "mlp.1.bias"):
         sd[k] = torch.from_numpy(W[k].copy())
-    z = [W[i] for n in model.graph.node if n.op_type == "Add" for i in n.input
-         if i in W and W[i].shape == (cfg.n_points, 1)]
-    if len(z) != 1:
-        raise ValueError(f"{path}: expected one per-keypoint depth mean, found {len(z)}")
-    sd["z_mean"] = torch.from_numpy(z[0][:, 0].copy())  # the shipped training data's, not the template's
-    missing = [n for n, _, _ in pairs if n not in done and n != "keypoint_maps"]
+    if "z_mean" in sd:  # the first stage lifts to the viewpoints in its graph (the fovea does not)
+        z = [W[i] for n in model.graph.node if n.op_type == "Add" for i in n.input
+             if i in W and W[i].shape == (cfg.n_points, 1)]
+        if len(z) != 1:
+            raise ValueError(f"{path}: expected one per-keypoint depth mean, found {len(z)}")
+        sd["z_mean"] = torch.from_numpy(z[0][:, 0].copy())  # the shipped training data's, not the template's
+    missing = [n for n, _, _ in pairs if n not in done]
     if missing:
         raise ValueError(f"{path}: the ONNX model has no weights for {missing}")
     net.load_state_dict(sd)

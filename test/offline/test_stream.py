@@ -89,6 +89,30 @@ def test_stream_trains_on_fresh_chunks_resumes_and_exports(tmp_path):
     assert json.loads((model3 / "kr6r900sixx.json").read_text())["fovea"]["file"] == "kr6r900sixx_fovea.onnx"
 
 
+def test_the_fovea_stage_streams_its_own_renders_at_a_new_size_from_the_shipped_fovea(tmp_path):
+    """--stage fovea: fovea renders (its own seed range), the shipped fovea's network unfolded from its ONNX file,
+    at 64 px instead of 96 (its encoder kept, its coordinate head new), exported beside a first stage."""
+    out, val = tmp_path / "fovea", tmp_path / "fval"
+    log = _run(["--stage", "fovea", "--fovea-size", "64", "--out", str(out), "--val-dir", str(val),
+                "--init", str(SOURCE_ROOT / "models" / "kr6r900sixx_fovea.onnx"), "--max-steps", "3", *TINY],
+               tmp_path)
+    assert "new (shapes changed)" in log and "mlp.0" in log and "stem.0" not in log.split("new (shapes")[1]
+    state = torch.load(out / "kr6r900sixx_fovea.pt", weights_only=False)
+    assert state["fovea"]["size"] == 64 and state["cfg"]["input_size"] == 64
+    assert len(state["keypoint_index"]) == state["cfg"]["n_points"] == 97
+    from offline.learn.stream import FOVEA_FIRST_SEED
+
+    assert state["seeds"][0] >= FOVEA_FIRST_SEED
+    assert np.isfinite(float(_log(out)[-1]["val_error_mm"]))
+    model_dir = tmp_path / "models"
+    _run(["--out", str(SOURCE_ROOT / "models" / "campaign"), "--export", str(model_dir), "--fovea",
+          str(out / "kr6r900sixx_fovea.pt")], tmp_path)
+    md = json.loads((model_dir / "kr6r900sixx.json").read_text())
+    assert md["fovea"]["spec"]["size"] == 64
+    sess = ort.InferenceSession(str(model_dir / md["fovea"]["file"]))
+    assert sess.run(None, {sess.get_inputs()[0].name: np.zeros((1, 3, 64, 64), np.float32)})[0].shape == (1, 97, 3)
+
+
 @pytest.mark.skipif(shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists(),
                     reason="torchrun is not installed")
 def test_ddp_two_cpu_processes_end_with_the_same_weights(tmp_path):
