@@ -225,9 +225,6 @@ def _param_arg(v) -> str:
     return str(v)
 
 
-MONITOR_INPUTS = "monitor_inputs.npz"  # an in-process replay's monitor inputs, beside its recording
-
-
 class Session:
     """``with Session(bag, recording) as s: s.play()`` -- see the module docstring."""
 
@@ -414,7 +411,7 @@ class Session:
             res.recorded = dict(self.recorder.counts)
             self._write_session_json(res)
             if self.node is not None and self.node.monitor_inputs is not None:
-                from offline.bags.remonitor import save_inputs
+                from offline.bags.remonitor import MONITOR_INPUTS, save_inputs
 
                 save_inputs(self.recording / MONITOR_INPUTS, self.node)
         return res

@@ -24,6 +24,7 @@ import numpy as np
 from armpose_ros.monitor import Check, FaultMonitor, Level, MonitorConfig, RaisedBy
 
 LATENCY_S = 0.02  # a status's time after its image stamp (the node's, about)
+MONITOR_INPUTS = "monitor_inputs.npz"  # an in-process replay's monitor inputs, beside its recording
 
 
 def save_inputs(path: Path, node) -> Path:
@@ -98,7 +99,6 @@ def statuses(inputs: Path, params: dict | None = None, encoder_stamps: np.ndarra
 
 def score_bag(bag: Path, recording: Path, params: dict | None = None, **kw):
     """:func:`offline.bags.score.score_bag` with the statuses of today's monitor on the recorded inputs."""
-    from offline.bags.bagrun import MONITOR_INPUTS
     from offline.bags.score import ESTIMATE_TOPIC, DiagSeries, load_ground_truth, read_joint_states, score_series
 
     bag, recording = Path(bag), Path(recording)
