@@ -146,8 +146,15 @@ DASHBOARD_PARAMETERS: dict[str, Param] = {k: _p(*v) for k, v in {
     "token": ("", "access token: every request must carry it (?token=, a Bearer header, or the cookie the page "
                   "sets); empty: the ARMPOSE_DASHBOARD_TOKEN environment variable, else none (loopback only)"),
     "estimator_name": (NODE_NAME, "the estimator node whose statuses are shown (their names start with it)"),
-    "debug_image_topic": (f"/{NODE_NAME}/debug_image", "the estimator's operator overlay (sensor_msgs/Image) "
-                                                       "shown as the live view"),
+    "image_topic": ("/image", "the camera images the estimator reads (sensor_msgs/Image): the live view, on which "
+                              "the page draws the skeletons (the estimator draws nothing for it)"),
+    "estimate_topic": (f"/{NODE_NAME}/joint_states", "the estimator's estimate (sensor_msgs/JointState): the "
+                                                     "camera's skeleton, drawn on the image of its stamp"),
+    "encoder_topic": ("/joint_states", "the encoders (sensor_msgs/JointState): the encoder's skeleton"),
+    "camera_config": ("", "camera YAML the skeletons are projected with; empty: config/camera.yaml, as the "
+                          "estimator's default"),
+    "model_path": ("", "the model whose metadata holds the robot's kinematics; empty: the shipped model, as the "
+                       "estimator's default"),
     "max_fps": (10.0, "live view: at most this many JPEG frames a second to each browser"),
     "jpeg_quality": (80, "live view: JPEG quality (1-100)"),
     "live_view_scale": (0.5, "live view: the image is scaled by this before it is sent (1.0: full size); half size "

@@ -1,10 +1,10 @@
 """The estimator's end-to-end latency with the dashboard and a connected browser, beside its latency without.
 
 Two runs of ``benchmarks/node_latency.py`` (same settings, one after the other): first the estimator alone, then
-with the dashboard in its own process (``python -m armpose_ros.ros.dashboard_node``: it subscribes
-``~/debug_image``, so the estimator draws its overlay, at most ``debug_image_max_hz``) and headless Chromium
-showing its page (in a third process: live view at up to 10 fps, pushed state).  The criterion: the end-to-end
-p50 with the dashboard is within 10 % of the p50 without.
+with the dashboard in its own process (``python -m armpose_ros.ros.dashboard_node``: it subscribes the camera
+images, the estimate and the encoders, and the page draws the skeletons, so the estimator does no work for it)
+and headless Chromium showing its page (in a third process: live view at up to 10 fps, pushed state).  The
+criterion: the end-to-end p50 with the dashboard is within 10 % of the p50 without.
 
     python benchmarks/dashboard_latency.py            # -> benchmarks/results/dashboard_latency.{json,md}
     python benchmarks/dashboard_latency.py --frames 300 --out /tmp/bench
@@ -21,6 +21,8 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -86,42 +88,47 @@ def summary(r: dict) -> dict:
             "dropped_busy": s["dropped_busy"], "processing_rate_hz": s["processing_rate_hz"]}
 
 
+def _get(d: dict, path) -> float:
+    for k in path:
+        d = d[k]
+    return float(d)
+
+
 def markdown(res: dict) -> str:
-    a, b = res["without"], res["with_dashboard"]
-    rows = [("end to end p50 (ms)", a["end_to_end_ms"]["p50"], b["end_to_end_ms"]["p50"]),
-            ("end to end p99 (ms)", a["end_to_end_ms"]["p99"], b["end_to_end_ms"]["p99"]),
-            ("node, arrival to published, p50 (ms)", a["node_latency_ms"]["p50"], b["node_latency_ms"]["p50"]),
-            ("processing rate (Hz)", a["processing_rate_hz"], b["processing_rate_hz"]),
-            ("frames dropped while busy", a["dropped_busy"], b["dropped_busy"])]
-    br = res["browser"]
+    m0, m1 = res["median"]["without"], res["median"]["with_dashboard"]
+    rows = [("end to end p50 (ms)", "end_to_end_p50_ms"), ("end to end p99 (ms)", "end_to_end_p99_ms"),
+            ("node, arrival to published, p50 (ms)", "node_p50_ms"), ("processing rate (Hz)", "processing_rate_hz"),
+            ("frames dropped while busy", "dropped_busy")]
     dp = res["settings"].get("dashboard_parameters", {})
+    pairs = res["pairs"]
     lines = ["# Estimator latency with the dashboard", "",
              f"{res['settings']['frames']} frames of 640x480 rgb8 at {res['settings']['rate_hz']:g} Hz "
              f"({res['settings']['images']}), model `{res['model']}`, the node's default parameters; "
              f"{res['machine']['cpus']} CPUs ({res['machine']['cpu']}); {res['date']}. "
-             "Without: the estimator alone. With: the dashboard in its own process (subscribed to ~/debug_image, so "
-             "the estimator draws its overlay, at most debug_image_max_hz; dashboard parameters: "
-             f"{', '.join(f'{k} {v}' for k, v in dp.items()) or 'defaults'}"
-             ") and headless Chromium on the same machine showing the page "
-             f"(it received {br.get('frames', '?')} live-view frames and {br.get('state_updates', '?')} state "
-             "updates).", "",
+             f"{len(pairs)} pairs of runs, alternated: the estimator alone, then with the dashboard in its own "
+             "process (subscribed to the camera images, the estimate and the encoders; the page draws the "
+             f"skeletons; dashboard parameters: {', '.join(f'{k} {v}' for k, v in dp.items()) or 'defaults'}) and "
+             "headless Chromium on the same machine showing the page (live-view frames received per pair: "
+             f"{', '.join(str(p['browser'].get('frames', '?')) for p in pairs)}). Medians over the pairs:", "",
              "| | without | with dashboard + browser | change |", "|---|---:|---:|---:|"]
-    for name, x, y in rows:
-        ch = f"{100 * (y - x) / x:+.1f} %" if isinstance(x, float) and x else f"{y - x:+g}"
-        lines.append(f"| {name} | {x:.2f} | {y:.2f} | {ch} |" if isinstance(x, float)
-                     else f"| {name} | {x} | {y} | {ch} |")
-    cw = res.get("cpu_cores", {})
-    if cw:
-        lines += ["", "CPU used during the runs (cores: CPU time / wall time): estimator and image publisher "
-                  f"{cw['without']['estimator_and_publisher']:.2f} alone, "
-                  f"{cw['with_dashboard']['estimator_and_publisher']:.2f} with the dashboard; the dashboard "
-                  f"{cw['with_dashboard']['dashboard']:.2f}; the browser {cw['with_dashboard']['browser']:.2f} "
-                  "(over its whole life, page load included)."]
+    for name, key in rows:
+        x, y = m0[key], m1[key]
+        ch = f"{100 * (y - x) / x:+.1f} %" if x else f"{y - x:+g}"
+        lines.append(f"| {name} | {x:.2f} | {y:.2f} | {ch} |")
+    lines += ["", "Each pair (end-to-end p50 without -> with, ms; CPU cores: estimator and publisher alone / with, "
+              "dashboard, browser over its life):", ""]
+    for k, p in enumerate(pairs):
+        c = p["cpu_cores"]
+        lines.append(f"- {k + 1}: {p['without']['end_to_end_ms']['p50']:.2f} -> "
+                     f"{p['with_dashboard']['end_to_end_ms']['p50']:.2f}; "
+                     f"{c['without']['estimator_and_publisher']:.2f} / "
+                     f"{c['with_dashboard']['estimator_and_publisher']:.2f}, {c['with_dashboard']['dashboard']:.2f}, "
+                     f"{c['with_dashboard']['browser']:.2f}")
     c = res["criterion"]
-    lines += ["", f"Criterion: end-to-end p50 with the dashboard within {100 * LIMIT:.0f} % of the p50 without: "
-              f"**{'met' if c['met'] else 'NOT met'}** ({100 * c['p50_change']:+.1f} %).", "",
-              "One run each, one after the other, on a shared machine: differences of a few per cent are within "
-              "the run-to-run spread. Reproduce: `python benchmarks/dashboard_latency.py`.", ""]
+    lines += ["", f"Criterion: the median end-to-end p50 with the dashboard within {100 * LIMIT:.0f} % of the one "
+              f"without: **{'met' if c['met'] else 'NOT met'}** ({100 * c['p50_change']:+.1f} %).", "",
+              "On a shared machine one run's p50 moves by 10-20 % from the next; hence pairs, alternated, and "
+              "medians. Reproduce: `python benchmarks/dashboard_latency.py`.", ""]
     return "\n".join(lines)
 
 
@@ -135,6 +142,7 @@ def main(argv=None) -> None:
     ap.add_argument("--rate", type=float, default=30.0)
     ap.add_argument("--images", default="rendered", help="as node_latency.py's --images")
     ap.add_argument("--out", default=None, help="output folder (default benchmarks/results)")
+    ap.add_argument("--pairs", type=int, default=3, help="alternated pairs of runs (without, with)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="a dashboard parameter for the second run (e.g. max_fps=5); default: the node's defaults")
     ap.add_argument("--browser", default=None, help=argparse.SUPPRESS)
@@ -151,34 +159,44 @@ def main(argv=None) -> None:
 
     args = node_args(a)
     node_latency.load_images(a.images)  # renders and caches them before either run
-    print("dashboard_latency: run 1, the estimator alone", flush=True)
-    c0, w0 = self_cpu_s(), time.monotonic()
-    without = node_latency.run(args)
-    cpu = {"without": {"estimator_and_publisher": (self_cpu_s() - c0) / (time.monotonic() - w0)}}
-    print("dashboard_latency: run 2, with the dashboard and a browser", flush=True)
     run_s = (a.frames + a.warmup) / a.rate + 40
     dash_params = dict(kv.split("=", 1) for kv in a.set)
-    with DashboardChild(port=0, params=dash_params) as dash:
-        b0, bw = children_cpu_s(), time.monotonic()
-        browser = subprocess.Popen([sys.executable, __file__, "--browser", dash.url, "--seconds", str(run_s)],
-                                   stdout=subprocess.PIPE, text=True)
-        time.sleep(5)  # the page is open and connected
-        c0, d0, w0 = self_cpu_s(), proc_cpu_s(dash.proc.pid), time.monotonic()
-        with_dash = node_latency.run(args)
-        w = time.monotonic() - w0
-        cpu["with_dashboard"] = {"estimator_and_publisher": (self_cpu_s() - c0) / w,
-                                 "dashboard": (proc_cpu_s(dash.proc.pid) - d0) / w}
-        out, _ = browser.communicate(timeout=run_s + 60)
-        cpu["with_dashboard"]["browser"] = (children_cpu_s() - b0) / (time.monotonic() - bw)
-    seen = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
-    p0, p1 = without["end_to_end_ms"]["p50"], with_dash["end_to_end_ms"]["p50"]
+    pairs = []
+    for k in range(a.pairs):  # alternated: the machine's drift between runs falls on both sides alike
+        print(f"dashboard_latency: pair {k + 1} of {a.pairs}: the estimator alone", flush=True)
+        c0, w0 = self_cpu_s(), time.monotonic()
+        without = node_latency.run(args)
+        cpu = {"without": {"estimator_and_publisher": (self_cpu_s() - c0) / (time.monotonic() - w0)}}
+        print(f"dashboard_latency: pair {k + 1} of {a.pairs}: with the dashboard and a browser", flush=True)
+        with DashboardChild(port=0, params=dash_params) as dash:
+            b0, bw = children_cpu_s(), time.monotonic()
+            browser = subprocess.Popen([sys.executable, __file__, "--browser", dash.url, "--seconds", str(run_s)],
+                                       stdout=subprocess.PIPE, text=True)
+            time.sleep(5)  # the page is open and connected
+            c0, d0, w0 = self_cpu_s(), proc_cpu_s(dash.proc.pid), time.monotonic()
+            with_dash = node_latency.run(args)
+            w = time.monotonic() - w0
+            cpu["with_dashboard"] = {"estimator_and_publisher": (self_cpu_s() - c0) / w,
+                                     "dashboard": (proc_cpu_s(dash.proc.pid) - d0) / w}
+            out, _ = browser.communicate(timeout=run_s + 60)
+            cpu["with_dashboard"]["browser"] = (children_cpu_s() - b0) / (time.monotonic() - bw)
+        seen = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+        pairs.append({"without": summary(without), "with_dashboard": summary(with_dash), "browser": seen,
+                      "cpu_cores": cpu})  # CPU time / wall time of each process during its run (1.0: one core)
+    med = lambda side, *path: float(np.median([_get(p[side], path) for p in pairs]))  # noqa: E731
+    p0, p1 = med("without", "end_to_end_ms", "p50"), med("with_dashboard", "end_to_end_ms", "p50")
     res = {"benchmark": "dashboard_latency", "date": datetime.now(UTC).isoformat(timespec="seconds"),
            "model": without["model"]["name"], "machine": without["machine"],
            "settings": {"frames": a.frames, "warmup": a.warmup, "rate_hz": a.rate, "images": a.images,
-                        "dashboard_parameters": dash_params},
-           "without": summary(without), "with_dashboard": summary(with_dash), "browser": seen,
-           "cpu_cores": cpu,  # CPU time / wall time of each process during its run (1.0: one core busy)
-           "criterion": {"limit": LIMIT, "p50_change": (p1 - p0) / p0, "met": bool(p1 <= (1 + LIMIT) * p0)}}
+                        "pairs": a.pairs, "dashboard_parameters": dash_params},
+           "median": {side: {"end_to_end_p50_ms": med(side, "end_to_end_ms", "p50"),
+                             "end_to_end_p99_ms": med(side, "end_to_end_ms", "p99"),
+                             "node_p50_ms": med(side, "node_latency_ms", "p50"),
+                             "processing_rate_hz": med(side, "processing_rate_hz"),
+                             "dropped_busy": med(side, "dropped_busy")} for side in ("without", "with_dashboard")},
+           "pairs": pairs,
+           "criterion": {"limit": LIMIT, "p50_change": (p1 - p0) / p0, "met": bool(p1 <= (1 + LIMIT) * p0),
+                         "on": "the median over the pairs of the end-to-end p50"}}
     dest = Path(a.out) if a.out else ROOT / "benchmarks" / "results"
     dest.mkdir(parents=True, exist_ok=True)
     (dest / "dashboard_latency.json").write_text(json.dumps(res, indent=1) + "\n")

@@ -284,7 +284,7 @@ def run(args) -> dict:
     if len(recs) < 10:
         sys.exit(f"only {len(recs)} frames were processed after the warm-up")
     stages = {}
-    for s in ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish"):
+    for s in ("wait", "decode", "preprocess", "onnx", "fovea", "fit", "publish", "seeded"):
         v = np.array([r["timings"].get(s, np.nan) for r in recs]) * 1e3
         stages[s] = {"p50": pct(v, 50), "p99": pct(v, 99)}
     e2e = np.array([r["e2e"] for r in recs]) * 1e3
@@ -374,6 +374,9 @@ def markdown(r: dict) -> str:
     lines.append(f"| node, arrival to published | {n['p50']:.2f} | {n['p99']:.2f} |")
     e = r["end_to_end_ms"]
     lines.append(f"| **end to end**, stamp to published | **{e['p50']:.2f}** | **{e['p99']:.2f}** |")
+    if "seeded" in s and np.isfinite(s["seeded"]["p50"]):
+        lines.append(f"| after publishing: the encoder-seeded fit (the monitor's) | {s['seeded']['p50']:.2f} | "
+                     f"{s['seeded']['p99']:.2f} |")
     lines += [
         "",
         f"Targets: end-to-end p50 <= {t['e2e_p50_ms']:.0f} ms: **{'met' if t['p50_met'] else 'NOT met'}**; "

@@ -245,7 +245,7 @@ def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import Image, JointState
 
     from armpose_ros.image_decode import byte_array
     from armpose_ros.ros.dashboard_node import DashboardNode
@@ -256,14 +256,16 @@ def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
                                                            Parameter("estimator_name", value="fake_estimator")])
     fake = rclpy.create_node("fake_estimator", context=ctx)
     dpub = fake.create_publisher(DiagnosticArray, "/diagnostics", 10)
-    ipub = fake.create_publisher(Image, "/armpose_estimator/debug_image", 1)
+    ipub = fake.create_publisher(Image, "/image", 1)
+    epub = fake.create_publisher(JointState, "/armpose_estimator/joint_states", 10)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     ex.add_node(fake)
     th = threading.Thread(target=ex.spin, daemon=True)
     th.start()
-    img = Image(height=48, width=64, encoding="rgb8", step=64 * 3)
-    img.data = byte_array(np.full((48, 64, 3), 200, np.uint8))
+    img = Image(height=480, width=640, encoding="rgb8", step=640 * 3)
+    img.data = byte_array(np.full((480, 640, 3), 200, np.uint8))
+    est = JointState(name=[f"joint_a{i}" for i in range(1, 7)], position=[0.0, -1.57, 1.57, 0.0, 0.5, 0.0])
 
     def publish(level):
         arr = DiagnosticArray()
@@ -276,27 +278,35 @@ def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
     async def watch():
         async with aiohttp.ClientSession() as cs, cs.ws_connect(f"http://127.0.0.1:{node.server.port}/ws") as ws:
             import json
-            seen, frames, t_end = None, 0, time.monotonic() + 15
+            seen, frames, overlay, t_end = None, 0, None, time.monotonic() + 15
+            k = 0
             while time.monotonic() < t_end and (seen is None or frames == 0):
                 publish(2)
+                k += 1
+                img.header.stamp.sec = est.header.stamp.sec = k  # the estimate of that image
                 ipub.publish(img)
+                time.sleep(0.02)
+                epub.publish(est)
                 try:
                     m = await ws.receive(timeout=0.3)
                 except TimeoutError:
                     continue
                 if m.type == aiohttp.WSMsgType.BINARY:
+                    assert overlay is not None and overlay["type"] == "overlay"  # sent just before its frame
                     frames += 1
                     assert m.data[:2] == b"\xff\xd8"  # JPEG
                     shape = cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR).shape
-                    assert shape[:2] == (24, 32), shape  # live_view_scale 0.5 of the 64x48 image
+                    assert shape[:2] == (240, 320), shape  # live_view_scale 0.5 of the 640x480 image
                 else:
                     d = json.loads(m.data)
                     if d["type"] == "state" and d["joints"]:
                         seen = d
-            return seen, frames
+                    if d["type"] == "overlay":
+                        overlay = d
+            return seen, frames, overlay
 
     try:
-        seen, frames = run_async(watch())
+        seen, frames, overlay = run_async(watch())
     finally:
         ex.shutdown()
         th.join(timeout=5)
@@ -307,6 +317,10 @@ def test_the_node_shows_the_estimators_diagnostics_and_live_view(ros_env):
     assert [j["joint"] for j in seen["joints"]] == ["joint_a3"]
     assert seen["joints"][0]["display"] == "ERROR" and seen["joints"][0]["discrepancy_deg"] == -42.5
     assert frames >= 1 and node.frames_encoded >= 1
+    # the estimate's skeleton, projected by the dashboard (the camera's 640x480 pixels at live_view_scale 0.5)
+    assert overlay["width"] == 320 and overlay["estimate"] is not None and len(overlay["edges"]) >= 6
+    pts = np.array([p for p in overlay["estimate"] if p is not None])
+    assert len(pts) >= 6 and ((pts >= 0) & (pts < 320)).all() and np.ptp(pts[:, 1]) > 20  # the arm, upright
 
 
 def test_the_node_module_runs_from_the_source_tree_and_exits_on_sigint(ros_env):

@@ -88,7 +88,7 @@ class DashboardServer:
         self.static_dir = Path(static_dir)
         self.clock = clock
         self.frames_sent = 0
-        self._frame: bytes | None = None
+        self._frame: tuple[bytes, str | None] | None = None  # (JPEG, its overlay as JSON)
         self._clients: set[_Client] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner: web.AppRunner | None = None
@@ -111,11 +111,12 @@ class DashboardServer:
         if loop is not None and not loop.is_closed():
             loop.call_soon_threadsafe(self._schedule_broadcast)
 
-    def push_frame(self, jpeg: bytes) -> None:
-        """A new live-view frame (JPEG): each page gets the newest at most ``max_fps`` times a second."""
+    def push_frame(self, jpeg: bytes, overlay: dict | None = None) -> None:
+        """A new live-view frame (JPEG) and what the page draws on it (``overlay``, sent as JSON just before the
+        frame): each page gets the newest at most ``max_fps`` times a second."""
         loop = self._loop
         if loop is not None and not loop.is_closed():
-            loop.call_soon_threadsafe(self._set_frame, bytes(jpeg))
+            loop.call_soon_threadsafe(self._set_frame, (bytes(jpeg), None if overlay is None else _json(overlay)))
 
     def start(self, timeout: float = 10.0) -> str:
         ready, err = threading.Event(), []
@@ -251,14 +252,17 @@ class DashboardServer:
                 if frame is None:
                     continue
                 t = time.monotonic()
-                await client.ws.send_bytes(frame)
+                jpeg, overlay = frame
+                if overlay is not None:
+                    await client.ws.send_str(overlay)  # the page draws it on the frame that follows
+                await client.ws.send_bytes(jpeg)
                 self.frames_sent += 1
                 await asyncio.sleep(max(0.0, self.min_frame_period - (time.monotonic() - t)))
         except (ConnectionError, RuntimeError, asyncio.CancelledError):
             pass
 
-    def _set_frame(self, jpeg: bytes) -> None:
-        self._frame = jpeg
+    def _set_frame(self, frame: tuple[bytes, str | None]) -> None:
+        self._frame = frame
         for c in self._clients:
             c.frame_ready.set()
 

@@ -216,9 +216,10 @@ def main(argv=None) -> int:
         if a.dashboard:
             from offline.bags.dashboard_child import DashboardChild
 
-            dashboard = DashboardChild(port=a.dashboard_port, domain_id=domain)
+            dashboard = DashboardChild(port=a.dashboard_port, domain_id=domain,
+                                       params={"image_topic": gt["topics"]["image"]})
         with Session(bag, rec, estimator=a.estimator, model_path=model if a.estimator == "model" else None,
-                     domain_id=domain, params={"diagnostics_period_s": 0.5, "publish_debug_image": a.dashboard}) as s:
+                     domain_id=domain, params={"diagnostics_period_s": 0.5}) as s:
             if dashboard is not None:
                 print(f"demo: the dashboard is at {dashboard.url} (open it now: the replay starts in "
                       f"{a.dashboard_wait:.0f} s; it is served until the bag ends)", flush=True)

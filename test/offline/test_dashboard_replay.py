@@ -51,10 +51,12 @@ def test_the_dashboard_follows_a_replayed_fault_and_says_when_the_estimator_is_g
                 first_raise.append(now)
 
     page = chromium.new_page(viewport={"width": 1400, "height": 1250})
+    from offline.bags.scenario import read_ground_truth
+
     with DashboardChild(port=0, domain_id=int(ros_env["ROS_DOMAIN_ID"]),
-                        params={"estimator_timeout_s": 2.0}) as dash:
-        s = Session(bag, None, estimator="model", params={"diagnostics_period_s": 0.25, "publish_debug_image": True},
-                    on_diagnostics=on_diag)
+                        params={"estimator_timeout_s": 2.0,
+                                "image_topic": read_ground_truth(bag)["topics"]["image"]}) as dash:
+        s = Session(bag, None, estimator="model", params={"diagnostics_period_s": 0.25}, on_diagnostics=on_diag)
         with s:
             page.goto(dash.url)
             page.locator("#joint-table tbody tr").nth(5).wait_for(timeout=30_000)
@@ -73,6 +75,7 @@ def test_the_dashboard_follows_a_replayed_fault_and_says_when_the_estimator_is_g
                     page.screenshot(path=str(shot), full_page=True)
             player.join()
             frames = int(page.evaluate("document.body.dataset.frames || '0'"))
+            drawn = page.evaluate("document.getElementById('live-overlay').dataset.drawn || '0'")
             page_raised = page.evaluate("window.__raised")
             alarms = page.evaluate("""() => Array.from(document.querySelectorAll('#alarm-table tbody tr'))
                 .map(tr => [tr.dataset.joint, tr.dataset.level, tr.cells[4].textContent])""")
@@ -112,6 +115,7 @@ def test_the_dashboard_follows_a_replayed_fault_and_says_when_the_estimator_is_g
     assert j2 and j2[-1][1] in ("WARN", "ERROR") and float(j2[-1][2].split()[0]) > 0, alarms
     # 4. the live view had frames; 5. the banner says the estimator is gone
     assert frames >= 3, frames
+    assert drawn == "2", drawn  # both skeletons drawn by the page on the camera's image
     assert "" in banners, banners  # while the bag played, nothing to say
     assert "gone" in banner and "armpose_estimator" in banner, banner
     assert shot is not None and shot.stat().st_size > 10_000

@@ -197,9 +197,53 @@ function onState(msg) {
   document.body.dataset.updates = String(msg.updates);
 }
 
+// --- live view: the camera's image and, drawn here, the skeletons of the same stamp ---------------
+const SKELETON = { estimate: "#00dcff", encoder: "#ffffff" };  // camera cyan, encoder white (the legend's)
+let pendingOverlay = null;  // the overlay message that comes just before its frame
+
+function drawSkeleton(ctx, pts, edges, colour, sx, sy, dx, dy) {
+  ctx.strokeStyle = colour;
+  ctx.fillStyle = colour;
+  ctx.lineWidth = 2;
+  for (const [a, b] of edges) {
+    const p = pts[a], q = pts[b];
+    if (!p || !q) continue;
+    ctx.beginPath();
+    ctx.moveTo(dx + p[0] * sx, dy + p[1] * sy);
+    ctx.lineTo(dx + q[0] * sx, dy + q[1] * sy);
+    ctx.stroke();
+  }
+  for (const p of pts) {
+    if (!p) continue;
+    ctx.beginPath();
+    ctx.arc(dx + p[0] * sx, dy + p[1] * sy, 3, 0, 2 * Math.PI);
+    ctx.fill();
+  }
+}
+
+function drawOverlay(ov) {
+  const canvas = document.getElementById("live-overlay");
+  const w = canvas.clientWidth, h = canvas.clientHeight;
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  const ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, w, h);
+  if (!ov || !ov.edges || !ov.width) { canvas.dataset.drawn = "0"; return; }
+  const s = Math.min(w / ov.width, h / ov.height);  // the image is shown contained, centred
+  const dx = (w - ov.width * s) / 2, dy = (h - ov.height * s) / 2;
+  let drawn = 0;
+  for (const key of ["encoder", "estimate"]) {
+    if (ov[key]) { drawSkeleton(ctx, ov[key], ov.edges, SKELETON[key], s, s, dx, dy); drawn += 1; }
+  }
+  canvas.dataset.drawn = String(drawn);
+  canvas.dataset.stamp = String(ov.stamp);
+}
+
 function onFrame(blob) {
   const img = document.getElementById("live-image");
   const url = URL.createObjectURL(new Blob([blob], { type: "image/jpeg" }));
+  const ov = pendingOverlay;
+  pendingOverlay = null;
+  img.onload = () => drawOverlay(ov);  // on the image it belongs to, once shown
   img.src = url;
   if (liveUrl) URL.revokeObjectURL(liveUrl);
   liveUrl = url;
@@ -216,6 +260,7 @@ function connect() {
     const msg = JSON.parse(ev.data);
     if (msg.type === "history") setHistory(msg);
     else if (msg.type === "state") onState(msg);
+    else if (msg.type === "overlay") pendingOverlay = msg;
   };
   ws.onclose = () => {
     conn.textContent = "disconnected: retrying"; conn.className = "conn-down";
