@@ -78,7 +78,9 @@ def test_stream_trains_on_fresh_chunks_resumes_and_exports(tmp_path):
     assert torch.load(out3 / "kr6r900sixx.pt", weights_only=False)["seeds"][0] >= \
         torch.load(CAMPAIGN, weights_only=False)["counters"]["next_seed"]  # the campaign's seeds go on
     _run(["--out", str(out3), "--export", str(model3), "--fovea", "shipped"], tmp_path)
-    x = np.random.default_rng(0).random((1, 3, 128, 128), dtype=np.float32)
+    from offline.learn.train import load_training_arrays, normalize, to_input
+
+    x = normalize(to_input(torch.from_numpy(load_training_arrays(val)[0][:8]))).numpy()  # renders, not noise
     got, want = run(ort.InferenceSession(str(model3 / "kr6r900sixx.onnx"))), run(ref)
     # metres: the shipped network after two steps at lr 1e-7 (its BatchNorms' running statistics moved with the
     # batches', on 16 renders here); the campaign's network is another one
