@@ -56,17 +56,11 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def self_cpu_s() -> float:
+def rusage_cpu_s(children: bool = False) -> float:
+    """CPU seconds of this process, or of its waited-for descendants (the browser and its helpers)."""
     import resource
 
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def children_cpu_s() -> float:
-    import resource
-
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)  # the waited-for descendants: the browser and its helpers
+    r = resource.getrusage(resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
 
 
@@ -164,22 +158,22 @@ def main(argv=None) -> None:
     pairs = []
     for k in range(a.pairs):  # alternated: the machine's drift between runs falls on both sides alike
         print(f"dashboard_latency: pair {k + 1} of {a.pairs}: the estimator alone", flush=True)
-        c0, w0 = self_cpu_s(), time.monotonic()
+        c0, w0 = rusage_cpu_s(), time.monotonic()
         without = node_latency.run(args)
-        cpu = {"without": {"estimator_and_publisher": (self_cpu_s() - c0) / (time.monotonic() - w0)}}
+        cpu = {"without": {"estimator_and_publisher": (rusage_cpu_s() - c0) / (time.monotonic() - w0)}}
         print(f"dashboard_latency: pair {k + 1} of {a.pairs}: with the dashboard and a browser", flush=True)
         with DashboardChild(port=0, params=dash_params) as dash:
-            b0, bw = children_cpu_s(), time.monotonic()
+            b0, bw = rusage_cpu_s(children=True), time.monotonic()
             browser = subprocess.Popen([sys.executable, __file__, "--browser", dash.url, "--seconds", str(run_s)],
                                        stdout=subprocess.PIPE, text=True)
             time.sleep(5)  # the page is open and connected
-            c0, d0, w0 = self_cpu_s(), proc_cpu_s(dash.proc.pid), time.monotonic()
+            c0, d0, w0 = rusage_cpu_s(), proc_cpu_s(dash.proc.pid), time.monotonic()
             with_dash = node_latency.run(args)
             w = time.monotonic() - w0
-            cpu["with_dashboard"] = {"estimator_and_publisher": (self_cpu_s() - c0) / w,
+            cpu["with_dashboard"] = {"estimator_and_publisher": (rusage_cpu_s() - c0) / w,
                                      "dashboard": (proc_cpu_s(dash.proc.pid) - d0) / w}
             out, _ = browser.communicate(timeout=run_s + 60)
-            cpu["with_dashboard"]["browser"] = (children_cpu_s() - b0) / (time.monotonic() - bw)
+            cpu["with_dashboard"]["browser"] = (rusage_cpu_s(children=True) - b0) / (time.monotonic() - bw)
         seen = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
         pairs.append({"without": summary(without), "with_dashboard": summary(with_dash), "browser": seen,
                       "cpu_cores": cpu})  # CPU time / wall time of each process during its run (1.0: one core)

@@ -32,6 +32,7 @@ from ..dashboard.server import BindError, DashboardServer
 from ..dashboard.state import DashboardState, Status
 from ..dds import use_package_dds_profile
 from ..image_decode import ImageDecodeError, decode_msg
+from ..inference import ModelFiles
 from ..metadata import ModelMetadata
 from ..overlay import skeleton_pixels
 from ..params import DASHBOARD_NODE_NAME, DASHBOARD_PARAMETERS
@@ -66,12 +67,12 @@ class DashboardNode(Node):
         model = str(p["model_path"]) or default_file(*DEFAULT_MODEL)[0]
         try:  # what the skeletons are projected with: the estimator's defaults
             self.camera = CameraModel.from_yaml(cam)
-            self.robot = ModelMetadata.load(model.rsplit(".", 1)[0] + ".json").robot
+            self.robot = ModelMetadata.load(ModelFiles.beside(model).metadata).robot
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"cannot draw the skeletons: camera {cam} or model {model}: {e}") from e
         self._frame_period = 1.0 / float(p["max_fps"]) if float(p["max_fps"]) > 0 else 0.1
         self._last_frame = -1e9
-        self._images: dict[float, Image] = {}  # the latest images by stamp, waiting for their estimate
+        self._images: dict[float, bytes] = {}  # the latest images (serialized) by stamp, waiting for their estimate
         self._encoder: bytes | None = None  # the latest encoder message, serialized
         self.frames_encoded = 0
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
@@ -131,7 +132,7 @@ class DashboardNode(Node):
 
     def _skeletons(self, est: JointState, width: int, height: int) -> dict:
         """The overlay the page draws on the frame: both skeletons' pixels (in the sent image's), the edges."""
-        names = list(self.robot.joint_names) if hasattr(self.robot, "joint_names") else list(est.name)
+        names = self.robot.joint_names
 
         def pose(m: JointState | None):
             if m is None:

@@ -85,15 +85,13 @@ def statuses(inputs: Path, params: dict | None = None, encoder_stamps: np.ndarra
         last = np.searchsorted(encoder_stamps, grid, side="right") - 1
         stale = (last < 0) | (grid - encoder_stamps[np.clip(last, 0, None)] > timeout)
         g = grid[stale]
-        if g.size:
+        if g.size:  # STALE rows, merged in time order
+            fill = (int(Level.STALE), Check.STALE.value, RaisedBy.NONE.value, np.nan, np.nan)
+            cols = [np.concatenate([a, np.full((g.size, dof), v, a.dtype)])
+                    for a, v in zip((level, check, raised, disc, conf), fill, strict=True)]
             t = np.concatenate([t, g])
-            level = np.concatenate([level, np.full((g.size, dof), int(Level.STALE))])
-            check = np.concatenate([check, np.full((g.size, dof), Check.STALE.value, object)])
-            raised = np.concatenate([raised, np.full((g.size, dof), RaisedBy.NONE.value, object)])
-            disc = np.concatenate([disc, np.full((g.size, dof), np.nan)])
-            conf = np.concatenate([conf, np.full((g.size, dof), np.nan)])
             order = np.argsort(t, kind="stable")
-            t, level, check, raised, disc, conf = (a[order] for a in (t, level, check, raised, disc, conf))
+            t, level, check, raised, disc, conf = t[order], *(a[order] for a in cols)
     return t, level, check, raised, disc, conf, np.asarray(cfg.warn_deg, float), np.asarray(cfg.error_deg, float)
 
 

@@ -406,6 +406,9 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
         _dist().barrier()
     vimg, vq, info = load_training_arrays(vdir)
     if fovea:
+        from offline.learn.train_fovea import DEPTH_WEIGHT
+        from offline.learn.train_fovea import validate as validate_fovea
+
         kin = _FoveaKinematics(info)
         _, vtgt, vR, vz0 = kin.arrays(vdir)
         vR_t, vz0_t = torch.from_numpy(vR), torch.from_numpy(vz0)
@@ -485,8 +488,6 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
         due = time.time() - t_row >= cfg.eval_minutes * 60 or done
         if due and steps_row and rank == 0:
             if fovea:
-                from offline.learn.train_fovea import validate as validate_fovea
-
                 vnet = net if device.type == "cpu" else copy.deepcopy(net).cpu()  # its validation is on the CPU
                 val_mm = validate_fovea(vnet, vimg_t, vtgt_t, vR_t, vz0_t, spec,
                                         precision=precision if device.type == "cpu" else None)["val_error_mm"]
@@ -542,8 +543,6 @@ def train_stream(out: Path, cfg: StreamConfig, init: Path | None = CAMPAIGN / "k
             pred, logits = step_net(normalize(x).to(device, memory_format=torch.channels_last))
         y, uv = y.to(device), uv.to(device)
         if fovea:  # as offline.learn.train_fovea: the pixels' cross-entropies and the depth offset's smooth L1 (cm)
-            from offline.learn.train_fovea import DEPTH_WEIGHT
-
             loss = net.heatmap_loss(tuple(t.float() for t in logits), uv) + DEPTH_WEIGHT * F.smooth_l1_loss(
                 pred[..., 2].float() * 100, y[..., 2] * 100, beta=0.5)
         else:
