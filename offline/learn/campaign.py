@@ -119,17 +119,22 @@ def _union(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
     return {k: max(a.get(k, 0), b.get(k, 0)) for k in {*a, *b}}
 
 
-def training_cost(run: Path, md, name: str, distinct: int | None = None) -> dict:
-    """This run's own training figures from its folder (``log.csv``, ``fovea/log.csv``) and the model's metadata."""
+def training_cost(run: Path, md, name: str, distinct: int | None = None, fovea_run: Path | None = None) -> dict:
+    """This run's own training figures from its folder (``log.csv``, ``fovea/log.csv``, or ``fovea_run``'s
+    ``log.csv``: a fovea trained in a run of its own, ``offline.learn.stream --stage fovea``) and the model's
+    metadata."""
     first = read_log(run / "log.csv")
     if first is None:
         raise CampaignError(f"{run / 'log.csv'} not found: --run must be the folder offline.learn.train (or the "
                             "pipeline's --out) wrote")
-    fovea = read_log(run / "fovea" / "log.csv")
+    fovea_dir = Path(fovea_run) if fovea_run is not None else run / "fovea"
+    fovea = read_log(fovea_dir / "log.csv")
+    if fovea_run is not None and fovea is None:
+        raise CampaignError(f"--fovea-run {fovea_run}: no log.csv there")
     training = md.extra.get("training") or {}
     ftraining = training.get("fovea")
     if md.fovea is not None and fovea is None:
-        print(f"note: the model has a fovea but {run / 'fovea' / 'log.csv'} is missing: its training is not "
+        print(f"note: the model has a fovea but {fovea_dir / 'log.csv'} is missing: its training is not "
               "counted", file=sys.stderr)
     ds = datasets_of(training, distinct, name)
     if not ds:
@@ -138,7 +143,8 @@ def training_cost(run: Path, md, name: str, distinct: int | None = None) -> dict
     fds = datasets_of(ftraining, None, name) if fovea is not None else {}
     cpu = first["hours"] * _threads(run, training.get("train_config"))
     if fovea is not None:
-        cpu += fovea["hours"] * _threads(run / "fovea", (ftraining or {}).get("train_config"))
+        cpu += fovea["hours"] * _threads(fovea_dir, (ftraining if isinstance(ftraining, dict) else {}).get(
+            "train_config"))
     return {"cpu_hours": cpu, "train_hours": first["hours"] + (fovea["hours"] if fovea else 0.0),
             "images_seen": first["images"], "fovea_images_seen": fovea["images"] if fovea else 0,
             "epochs": first["epochs"], "fovea_epochs": fovea["epochs"] if fovea else 0,
@@ -243,7 +249,8 @@ def write_rows(path: Path, rows: list[dict]) -> None:
 
 def record(model: Path, run: Path, name: str, commit: str = "", images: int = 500, seed: int = CAMPAIGN_SEED_BASE,
            csv_path: Path = DEFAULT_CSV, png: Path | None = DEFAULT_PNG, resume_of: str | None = None,
-           distinct: int | None = None, progress: bool = True, cpu_hours: float | None = None) -> dict:
+           distinct: int | None = None, progress: bool = True, cpu_hours: float | None = None,
+           fovea_run: Path | None = None) -> dict:
     """Evaluate ``model`` on the campaign's set, add this run's training to the row it continues, and put the
     row into the csv (replacing a row of the same name, in its place); then redraw the plot.  Returns the row."""
     model, run = Path(model), Path(run).resolve()
@@ -264,7 +271,7 @@ def record(model: Path, run: Path, name: str, commit: str = "", images: int = 50
     from armpose_ros.metadata import ModelMetadata
 
     md = ModelMetadata.load(ModelFiles.beside(model).metadata)
-    own = training_cost(run, md, name, distinct)  # before the evaluation: a missing log fails at once
+    own = training_cost(run, md, name, distinct, fovea_run)  # before the evaluation: a missing log fails at once
     if cpu_hours is not None:  # measured (the processes' CPU time), not each stage's wall clock x its threads
         own["cpu_hours"] = float(cpu_hours)
     errors = accuracy(model, images, seed, progress)
@@ -379,12 +386,17 @@ def main(argv=None):
     r.add_argument("--commit", default="", help="the code's short commit hash")
     r.add_argument("--images", type=int, default=500, help="fresh renders of the held-out set")
     r.add_argument("--seed", type=int, default=CAMPAIGN_SEED_BASE, help="the held-out set's seed (keep it fixed)")
+    r.add_argument("--fovea-run", default=None, type=Path,
+                   help="the fovea's own run folder (offline.learn.stream --stage fovea), when it is not --run's "
+                        "fovea/; a fovea-only run gives --run the first stage's unchanged folder, the row it "
+                        "continues has the same, so that stage is not counted twice")
     r.add_argument("--resume-of", default=None, help="the row this run continues: its training is added")
     r.add_argument("--distinct", type=int, default=None,
                    help="distinct training images of this run, when the model's metadata does not say")
     r.add_argument("--cpu-hours", type=float, default=None,
                    help="this run's training CPU hours as measured (default: each stage's wall clock x its threads, "
-                        "an upper bound on a shared machine)")
+                        "an upper bound on a shared machine); with --fovea-run and an unchanged first stage, "
+                        "both stages' (the first stage's share of the continued row is taken out again)")
     r.add_argument("--no-progress", action="store_true")
     c = sub.add_parser("ship-check", help="is a row's model better than the shipped one on every joint?")
     c.add_argument("--name", required=True, help="the candidate's row")
@@ -397,7 +409,7 @@ def main(argv=None):
     try:
         if a.cmd == "record":
             row = record(a.model, a.run, a.name, a.commit, a.images, a.seed, a.csv, a.png, a.resume_of, a.distinct,
-                         progress=not a.no_progress, cpu_hours=a.cpu_hours)
+                         progress=not a.no_progress, cpu_hours=a.cpu_hours, fovea_run=a.fovea_run)
             print(", ".join(f"{k}={_cell(row[k])}" for k in ("name", "cpu_hours", "images_seen", "distinct_images",
                                                               "val_mm", *(f"mae_tw_{j}" for j in JOINTS))))
         elif a.cmd == "ship-check":

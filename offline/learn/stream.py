@@ -607,6 +607,12 @@ def export(out: Path, model_dir: Path, fovea_ckpt: Path | str = CAMPAIGN / "kr6r
         return path
     path = export_onnx(net, md, model_dir)
     f = torch.load(fovea_ckpt, weights_only=False)
+    fc = f.get("counters") or {}
+    md.extra["training"]["fovea"] = {  # what a later --stage fovea --init <this .onnx> and the campaign read
+        "dataset": None, "net": f["cfg"], "train_config": {"threads": StreamConfig.threads},
+        **({"images": int(fc["distinct_images"]), "images_seen": int(fc["images_seen"])} if fc else {}),
+        **({"seed": f"stream{f['seeds'][0]}-{f['seeds'][1]}"} if f.get("seeds") else {}),
+        **({"datagen_config": f["datagen"]} if f.get("datagen") else {})}
     fnet = FoveaNet(NetConfig.from_dict(f["cfg"]))
     fnet.load_state_dict(f["net"])
     export_fovea(fnet, md, FoveaSpec.from_dict(f["fovea"]), np.asarray(f["keypoint_index"]), model_dir)

@@ -118,6 +118,23 @@ def test_resume_of_accumulates_training_and_counts_shared_data_once(no_eval, tin
     assert (tmp_path / "c.png").stat().st_size > 1000
 
 
+def test_a_fovea_only_run_adds_its_fovea_and_counts_the_unchanged_first_stage_once(no_eval, tiny_model, tmp_path):
+    csv_path = tmp_path / "c.csv"
+    first = fake_run(tmp_path / "c3")
+    b = cp.record(tiny_model, first, "c3", csv_path=csv_path, png=None, distinct=50, progress=False)
+    fov = tmp_path / "f1"
+    _write_log(fov / "log.csv", FOVEA_LOG, ("epoch", "train_loss", "val_error_mm", "val_pixel_px", "val_depth_mm",
+                                           "lr", "epoch_s", "img_per_s", "elapsed_min"))
+    f = cp.record(tiny_model, first, "c4", csv_path=csv_path, png=None, distinct=50, resume_of="c3",
+                  progress=False, fovea_run=fov, cpu_hours=b["cpu_hours"] + 0.5)
+    assert f["images_seen"] == b["images_seen"] and f["fovea_images_seen"] == 90_000
+    assert f["cpu_hours"] == pytest.approx(b["cpu_hours"] + 0.5, rel=1e-5)
+    assert float(f["fovea_val_mm"]) == 50.0
+    with pytest.raises(cp.CampaignError, match="no log.csv"):
+        cp.record(tiny_model, first, "c5", csv_path=csv_path, png=None, distinct=50, resume_of="c4",
+                  progress=False, fovea_run=tmp_path / "nowhere")
+
+
 def test_distinct_images_are_keyed_by_the_data_so_reruns_on_it_count_once():
     cfg = {"render": {"width": 128}}
     d1 = cp.datasets_of({"dataset": "/nowhere", "images": 1000, "seed": 101, "datagen_config": cfg}, None, "x")

@@ -111,6 +111,9 @@ def test_the_fovea_stage_streams_its_own_renders_at_a_new_size_from_the_shipped_
           str(out / "kr6r900sixx_fovea.pt")], tmp_path)
     md = json.loads((model_dir / "kr6r900sixx.json").read_text())
     assert md["fovea"]["spec"]["size"] == 64
+    # what a later --stage fovea --init of this file and the campaign's record need: the net, the data it saw
+    ft = md["extra"]["training"]["fovea"]
+    assert ft["net"]["input_size"] == 64 and ft["images_seen"] == state["counters"]["images_seen"] > 0
     sess = ort.InferenceSession(str(model_dir / md["fovea"]["file"]))
     assert sess.run(None, {sess.get_inputs()[0].name: np.zeros((1, 3, 64, 64), np.float32)})[0].shape == (1, 97, 3)
 
