@@ -53,6 +53,7 @@ class Estimate:
     iterations: int = 0
     mode: str = ""
     fovea_overlapped: bool = False  # the fovea was read beside the first stage, at the previous frame's anchor
+    cost: float = float("nan")  # the fit's robust cost over every usable point (FitResult.cost)
 
 
 @dataclass(frozen=True)
@@ -60,12 +61,15 @@ class Seeded:
     """The image's verdict on an encoder reading: the same cloud fitted from the encoder's pose (the refinement on
     the blind fit's kept points, :meth:`Estimator.seeded`).  ``discrepancy`` = wrap(q - encoder) (dof,) rad (the
     monitor's sign), NaN where the encoder had no value; ``sigma`` (dof,) rad, the fit's calibrated standard
-    deviation at q."""
+    deviation at q.  ``cost``: the fit's robust cost on the cloud (``FitResult.cost``), beside the blind fit's
+    ``Estimate.cost`` and its image twins' ``twin_costs`` (:meth:`Estimator.twin_costs`): whether the encoder's basin
+    explains the image as well as the blind reading does."""
 
     q: np.ndarray
     discrepancy: np.ndarray
     sigma: np.ndarray
     confidence: np.ndarray
+    cost: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -248,7 +252,7 @@ class Estimator:
         return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
                         points=P, residual=np.asarray(res.residual), stamp=stamp,
                         timings={**first.timings, "fovea": t_fovea, "fit": t3 - t2 + first.average_s},
-                        fovea_overlapped=overlapped,
+                        fovea_overlapped=overlapped, cost=float(getattr(res, "cost", np.nan)),
                         iterations=int(res.iterations), mode=str(res.mode))
 
     def seeded(self, est: Estimate, encoder) -> Seeded | None:
@@ -267,7 +271,23 @@ class Estimator:
                               kept=np.asarray(est.kept, bool) & mask)
         d = np.where(have, wrap_angle(np.asarray(res.q, dtype=float) - enc), np.nan)
         return Seeded(np.asarray(res.q, dtype=float), d, np.asarray(res.sigma_q, dtype=float),
-                      np.asarray(res.confidence, dtype=float))
+                      np.asarray(res.confidence, dtype=float), cost=float(getattr(res, "cost", np.nan)))
+
+    def twin_costs(self, est: Estimate) -> np.ndarray:
+        """The robust cost of each image twin of ``est.q`` (``RobotModel.image_twins``: the wrist flip, the
+        shoulder's near-twin, both: (3,)) on ``est``'s cloud, in that order (NaN for a twin outside the joint
+        limits): the image's own say between poses the nearest-to-the-encoder rule treats as equal (the
+        shoulder's near-twin changes thousands of silhouette pixels)."""
+        robot, q = self.robot, np.asarray(est.q, dtype=float)
+        shoulder = robot.shoulder_twin(q)
+        twins = [robot.wrist_flip(q), shoulder, None if shoulder is None else robot.wrist_flip(shoulder)]
+        out = np.full(3, np.nan)
+        ok = [k for k, tw in enumerate(twins) if tw is not None]
+        if ok:
+            P = np.asarray(est.points, dtype=float)
+            mask = np.isfinite(P).all(axis=1)
+            out[ok] = self.fitter.costs(np.stack([twins[k] for k in ok]), np.where(mask[:, None], P, 0.0), mask)
+        return out
 
     def _continuous(self, q: np.ndarray) -> np.ndarray:
         """With tracking, of the pose and its wrist twin (``RobotModel.wrist_flip``, the same image) the one nearer

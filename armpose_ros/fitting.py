@@ -127,7 +127,9 @@ class FitResult:
     ``residual`` (m,) m, distance of each point to the posed model at ``q`` (NaN where the input
     was masked out); ``observed`` (dof,) False for a joint that had too few points (only with
     ``allow_unobserved``); ``iterations`` of the optimizer's drop loop; ``nfev`` evaluations of
-    the refinement (0 in paper mode); ``mode`` 'paper' or 'refine'.
+    the refinement (0 in paper mode); ``mode`` 'paper' or 'refine'; ``cost`` the refinement's robust
+    cost at ``q`` over every usable point (not only the kept ones), so that fits of the same cloud from
+    different starts (blind, seeded at the encoder) can be compared: how well each explains the image.
     """
 
     q: np.ndarray
@@ -139,6 +141,7 @@ class FitResult:
     iterations: int
     nfev: int
     mode: str
+    cost: float = float("nan")
 
 
 class PoseFitter:
@@ -596,7 +599,20 @@ class PoseFitter:
         r = self._res_s(q, Ps)
         r[~ms] = np.nan
         return FitResult(q=q, confidence=conf, sigma_q=sigma_q, kept=ks[self._inv], residual=r[self._inv],
-                         observed=obs, iterations=it, nfev=nfev, mode=mode)
+                         observed=obs, iterations=it, nfev=nfev, mode=mode,
+                         cost=float(self._robust_costs(q, Ps, ms)[0]))
+
+    def costs(self, Q, P, mask=None) -> np.ndarray:
+        """The refinement's robust cost of each pose of Q (k, dof) over the usable points of P_predict (m, 3), as
+        ``FitResult.cost``: which of several hypotheses (the image twins, the encoder's basin) the cloud supports."""
+        P = np.asarray(P, dtype=float)
+        mask = self._check_mask(mask)
+        if P.ndim != 2:
+            raise ValueError(f"expected an (m, 3) P_predict, got shape {P.shape}")
+        P = self._check_predict(P, mask)
+        ms = mask[self._perm]
+        Ps = np.where(ms[:, None], P[self._perm], 0.0)
+        return self._robust_costs(np.asarray(Q, dtype=float).reshape(-1, self.dof), Ps, ms)
 
     def _descend(self, q, Ps, ms, q_ref, obs, mode):
         """The drop loop and the refinement from q (sorted order): (q, kept, local, iterations, nfev)."""

@@ -79,23 +79,29 @@ def render_trajectory(k: int, seed: int, duration: float, rate: float, est, work
     q_true = motion.at(times)
     lo, hi = est.robot.lower, est.robot.upper
     n, dof, no = len(times), 6, len(OFFSETS_DEG)
+    # beside the discrepancies, the seeded fits' sigma (rad) and robust costs, and the blind fit's cost: what an
+    # evidence weighted by each frame's uncertainty, or a choice between hypotheses by cost, is worked out from
     out = {"t": times, "q": q_true, "q_blind": np.zeros((n, dof)), "conf": np.zeros((n, dof)),
-           "d0": np.zeros((n, dof)), "d": np.zeros((n, no, dof, dof), np.float32), "signs": np.zeros((n, no, dof))}
+           "d0": np.zeros((n, dof)), "d": np.zeros((n, no, dof, dof), np.float32), "signs": np.zeros((n, no, dof)),
+           "sigma0": np.zeros((n, dof)), "sigma": np.zeros((n, no, dof, dof), np.float32),
+           "cost_blind": np.zeros(n), "cost0": np.zeros(n), "cost": np.zeros((n, no, dof), np.float32)}
     est.reset()
     for i, rgb in render_frames(sc, motion, times, workers):
         e = est.estimate(rgb, stamp=float(times[i]))
-        out["q_blind"][i], out["conf"][i] = e.q, e.confidence
-        out["d0"][i] = est.seeded(e, q_true[i]).discrepancy
+        out["q_blind"][i], out["conf"][i], out["cost_blind"][i] = e.q, e.confidence, e.cost
+        s0 = est.seeded(e, q_true[i])
+        out["d0"][i], out["sigma0"][i], out["cost0"][i] = s0.discrepancy, s0.sigma, s0.cost
         for a, o in enumerate(OFFSETS_DEG):
             for j in range(dof):
                 enc = offset_encoder(q_true[i], j, math.radians(o), lo, hi)
                 out["signs"][i, a, j] = np.sign(enc[j] - q_true[i, j])
-                out["d"][i, a, j] = est.seeded(e, enc).discrepancy
+                s = est.seeded(e, enc)
+                out["d"][i, a, j], out["sigma"][i, a, j], out["cost"][i, a, j] = s.discrepancy, s.sigma, s.cost
     return out
 
 
 def load_or_render(k: int, a, est) -> dict:
-    f = CACHE / f"traj_{a.seed}_{k}_{a.duration:g}s_{a.rate:g}hz.npz"
+    f = CACHE / f"traj_{a.seed}_{k}_{a.duration:g}s_{a.rate:g}hz_v2.npz"  # v2: with the fits' sigma and costs
     if f.is_file():
         return dict(np.load(f))
     t0 = time.time()
@@ -307,13 +313,23 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--workers", type=int, default=2, help="render processes")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a node parameter other than its default, e.g. evidence_min_fill=0.6 (the analysis of the "
+                         "cached trajectories is rerun in minutes)")
     a = ap.parse_args(argv)
+    import yaml
+
+    cfg = defaults()
+    for kv in a.set:  # before minutes of rendering: a typo fails at once
+        name, _, value = kv.partition("=")
+        if name not in cfg:
+            sys.exit(f"--set {kv}: the node has no parameter {name!r}")
+        cfg[name] = yaml.safe_load(value)
     from armpose_ros.estimator import Estimator
     from armpose_ros.paths import data_file
 
     est = Estimator.load(data_file("models", "kr6r900sixx.onnx"), threads=1)
     trajs = [load_or_render(k, a, est) for k in range(a.tune + a.validate + a.test)]
-    cfg = defaults()
     trial_s = max(HORIZONS_S)
     if a.duration < trial_s:
         sys.exit(f"--duration {a.duration}: a trial needs {trial_s:g} s")

@@ -407,3 +407,20 @@ def test_the_wrist_search_never_raises_the_fits_robust_cost(kp):
         assert on._robust_costs(a.q, Ps, ms)[0] <= on._robust_costs(b.q, Ps, ms)[0] + 1e-9
     with pytest.raises(ValueError, match="wrist_search"):
         PoseFitter(m, P0, lab, wrist_search=-1)
+
+
+def test_a_fits_cost_is_the_cost_of_its_pose_and_a_wrong_pose_costs_more(kp, rng):
+    """FitResult.cost and PoseFitter.costs are the same robust cost over every usable point, so fits from different
+    starts (blind, seeded at an encoder) and other hypotheses (image twins) can be compared on one cloud."""
+    _tool, m, P0, lab = kp
+    f = PoseFitter(m, P0, lab)
+    for q in poses(m, 4, rng):
+        P = corrupt(f.pose_points(q), rng, noise=0.005, outlier_fraction=0.2)[0]
+        mask = np.ones(len(P), bool)
+        mask[::7] = False  # masked points count in neither
+        res = f.fit(np.where(mask[:, None], P, np.nan), mask=mask)
+        wrong = res.q.copy()
+        wrong[0] += np.radians(10.0)
+        c = f.costs(np.stack([res.q, wrong]), np.where(mask[:, None], P, 0.0), mask)
+        assert c[0] == pytest.approx(res.cost, rel=1e-9) and c[1] > c[0]
+        assert f.costs(res.q, P)[0] != pytest.approx(res.cost, rel=1e-6)  # all points: another sum

@@ -507,7 +507,11 @@ class EstimatorNode(Node):
                                     seeded=None if seeded is None else seeded.discrepancy)
                 if self.monitor_inputs is not None:  # a harness re-scores the monitor offline from these
                     self.monitor_inputs.append((stamp, est.q, est.confidence, enc, jumps,
-                                                None if seeded is None else seeded.discrepancy))
+                                                None if seeded is None else seeded.discrepancy,
+                                                None if seeded is None else seeded.sigma,
+                                                (getattr(est, "cost", np.nan),
+                                                 np.nan if seeded is None else seeded.cost),
+                                                self._twin_costs(est)))
                 self._dirty |= [(r.level, r.step_event) for r in self.monitor.reports()] != before
                 self._last_processed_stamp = stamp
         if self._debug_pub is not None and self._debug_pub.get_subscription_count() > 0 and self._debug_due():
@@ -543,6 +547,14 @@ class EstimatorNode(Node):
             return fn(est, enc)
         except ValueError as e:
             self._problem("estimate", f"seeded fit failed: {e}", "failed")
+            return None
+
+    def _twin_costs(self, est):
+        """The blind estimate's image twins' costs on its cloud (recorded for offline work on the twin choice)."""
+        fn = getattr(self.estimator, "twin_costs", None)
+        try:
+            return fn(est) if callable(fn) else None
+        except ValueError:
             return None
 
     def _wait_for_encoder(self, stamp: float) -> None:

@@ -106,7 +106,10 @@ def test_the_monitor_rerun_offline_on_recorded_inputs_scores_as_the_node_did(tmp
     work, node_out, offline_out = tmp_path / "work", tmp_path / "node", tmp_path / "offline"
     common = ["--quick", "--estimator", "oracle", "--work", str(work)]
     fd.main([*common, "--out", str(node_out)])
-    assert (work / "recordings" / "fd_quick" / "monitor_inputs.npz").is_file()
+    rec = np.load(work / "recordings" / "fd_quick" / "monitor_inputs.npz")
+    n = len(rec["stamp"])
+    assert n > 100 and rec["seeded"].shape == rec["seeded_sigma"].shape == (n, 6)
+    assert rec["costs"].shape == (n, 2) and rec["twin_costs"].shape == (n, 3)  # NaN here: the oracle fits nothing
     fd.main([*common, "--remonitor", "--out", str(offline_out)])
     node = json.loads((node_out / "fault_detection.json").read_text())
     offline = json.loads((offline_out / "fault_detection.json").read_text())

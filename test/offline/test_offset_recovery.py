@@ -78,3 +78,8 @@ def test_the_nodes_evidence_thresholds_are_the_benchmarks():
     d = defaults()
     assert d["evidence_short_warn_deg"] == r["short_warn_deg"] and d["evidence_long_warn_deg"] == r["long_warn_deg"]
     assert all(d[k] == v for k, v in r["config"].items())  # the windows it was scored with
+
+
+def test_a_parameter_the_node_does_not_have_is_refused_before_any_rendering(orc):
+    with pytest.raises(SystemExit, match="no parameter 'evidence_long_warn'"):
+        orc.main(["--set", "evidence_long_warn=3", "--out", "/nonexistent"])

@@ -53,3 +53,20 @@ def test_a_missing_encoder_value_is_not_compared(frames):
     s = est.seeded(e, enc)
     assert np.isnan(s.discrepancy[4]) and np.isfinite(np.delete(s.discrepancy, 4)).all()
     assert est.seeded(e, np.full(6, np.nan)) is None
+
+
+def test_the_fits_costs_say_which_hypothesis_explains_the_image(frames):
+    """The encoder's basin at the true pose explains the image about as well as the blind reading, a seeded fit
+    stuck far from the image explains it worse, and the blind estimate's image twins are costed on its cloud."""
+    est, out = frames
+    for q_true, e in out:
+        healthy = est.seeded(e, q_true)
+        assert np.isfinite(e.cost) and healthy.cost <= 1.2 * e.cost
+        wrong = q_true.copy()
+        wrong[1:3] += np.radians([40.0, -60.0])  # the shoulder and elbow far off: a basin the cloud does not hold
+        P = np.asarray(e.points)
+        ok = np.isfinite(P).all(axis=1)
+        assert est.fitter.costs(wrong, np.where(ok[:, None], P, 0.0), ok)[0] > 2.0 * e.cost
+        tc = est.twin_costs(e)
+        assert tc.shape == (3,) and np.isfinite(tc[0])  # the wrist flip is always within the limits here
+        assert tc[0] <= 1.5 * e.cost  # the flip moves links 4-5 by millimetres: nearly the same cost
