@@ -252,7 +252,7 @@ class Estimator:
         return Estimate(q=q, confidence=np.asarray(res.confidence, dtype=float), kept=np.asarray(res.kept, bool),
                         points=P, residual=np.asarray(res.residual), stamp=stamp,
                         timings={**first.timings, "fovea": t_fovea, "fit": t3 - t2 + first.average_s},
-                        fovea_overlapped=overlapped, cost=float(getattr(res, "cost", np.nan)),
+                        fovea_overlapped=overlapped, cost=res.cost,
                         iterations=int(res.iterations), mode=str(res.mode))
 
     def seeded(self, est: Estimate, encoder) -> Seeded | None:
@@ -271,7 +271,7 @@ class Estimator:
                               kept=np.asarray(est.kept, bool) & mask)
         d = np.where(have, wrap_angle(np.asarray(res.q, dtype=float) - enc), np.nan)
         return Seeded(np.asarray(res.q, dtype=float), d, np.asarray(res.sigma_q, dtype=float),
-                      np.asarray(res.confidence, dtype=float), cost=float(getattr(res, "cost", np.nan)))
+                      np.asarray(res.confidence, dtype=float), cost=res.cost)
 
     def twin_costs(self, est: Estimate) -> np.ndarray:
         """The robust cost of each image twin of ``est.q`` (``RobotModel.image_twins``: the wrist flip, the
@@ -285,8 +285,7 @@ class Estimator:
         ok = [k for k, tw in enumerate(twins) if tw is not None]
         if ok:
             P = np.asarray(est.points, dtype=float)
-            mask = np.isfinite(P).all(axis=1)
-            out[ok] = self.fitter.costs(np.stack([twins[k] for k in ok]), np.where(mask[:, None], P, 0.0), mask)
+            out[ok] = self.fitter.costs(np.stack([twins[k] for k in ok]), P, np.isfinite(P).all(axis=1))
         return out
 
     def _continuous(self, q: np.ndarray) -> np.ndarray:

@@ -571,11 +571,9 @@ class PoseFitter:
             P = self.average_views(P)
         elif P.ndim != 2:
             raise ValueError(f"expected (n, m, 3) viewpoint clouds or an (m, 3) P_predict, got shape {P.shape}")
-        P = self._check_predict(P, mask)
+        Ps, ms = self._sorted_cloud(P, mask)
         q_ref = self._check_ref(q_ref)
-        ms = mask[self._perm]
         obs = self._require(ms)
-        Ps = np.where(ms[:, None], P[self._perm], 0.0)
 
         if q_init is not None:
             q0 = np.clip(self._check_ref(q_init), self._lower, self._upper)
@@ -605,14 +603,15 @@ class PoseFitter:
     def costs(self, Q, P, mask=None) -> np.ndarray:
         """The refinement's robust cost of each pose of Q (k, dof) over the usable points of P_predict (m, 3), as
         ``FitResult.cost``: which of several hypotheses (the image twins, the encoder's basin) the cloud supports."""
-        P = np.asarray(P, dtype=float)
-        mask = self._check_mask(mask)
-        if P.ndim != 2:
-            raise ValueError(f"expected an (m, 3) P_predict, got shape {P.shape}")
+        Ps, ms = self._sorted_cloud(P, self._check_mask(mask))
+        return self._robust_costs(np.asarray(Q, dtype=float).reshape(-1, self.dof), Ps, ms)
+
+    def _sorted_cloud(self, P, mask) -> tuple[np.ndarray, np.ndarray]:
+        """P_predict (m, 3), checked, in the kernels' (link-sorted) order with its masked points zeroed, and the
+        mask in that order."""
         P = self._check_predict(P, mask)
         ms = mask[self._perm]
-        Ps = np.where(ms[:, None], P[self._perm], 0.0)
-        return self._robust_costs(np.asarray(Q, dtype=float).reshape(-1, self.dof), Ps, ms)
+        return np.where(ms[:, None], P[self._perm], 0.0), ms
 
     def _descend(self, q, Ps, ms, q_ref, obs, mode):
         """The drop loop and the refinement from q (sorted order): (q, kept, local, iterations, nfev)."""

@@ -33,20 +33,16 @@ def save_inputs(path: Path, node) -> Path:
     node's parameters, its confidence tolerance and its model, as one ``.npz``."""
     rows, dof = node.monitor_inputs, len(node.joint_names)
 
-    def col(i):
-        return np.array([np.full(dof, np.nan) if r[i] is None else np.asarray(r[i], float).reshape(dof)
-                         for r in rows]).reshape(len(rows), dof)
-
-    def fixed(i, k):  # a column of k values a row (NaN where a row has none)
-        return np.array([np.full(k, np.nan) if len(r) <= i or r[i] is None else np.asarray(r[i], float).reshape(k)
+    def col(i, k=dof):  # a column of k values a row (NaN where a row has none)
+        return np.array([np.full(k, np.nan) if r[i] is None else np.asarray(r[i], float).reshape(k)
                          for r in rows]).reshape(len(rows), k)
 
     model = getattr(node, "model_path", "") or node.params.get("model_path", "")
     # beside the monitor's inputs, what offline work on the twin choice needs: the seeded fit's sigma (rad), the
     # blind and seeded fits' robust costs on the cloud, and the blind estimate's twins' (wrist, shoulder, both)
     np.savez_compressed(path, stamp=np.array([float(r[0]) for r in rows]), q=col(1), confidence=col(2),
-                        encoder=col(3), jump=col(4), seeded=col(5), seeded_sigma=fixed(6, dof),
-                        costs=fixed(7, 2), twin_costs=fixed(8, 3),
+                        encoder=col(3), jump=col(4), seeded=col(5), seeded_sigma=col(6),
+                        costs=col(7, 2), twin_costs=col(8, 3),
                         has_jump=np.array([r[4] is not None for r in rows], bool),
                         params=json.dumps(node.params, default=str),
                         confidence_tolerance_deg=float(node.confidence_tolerance_deg or np.nan),
