@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import rclpy
@@ -40,7 +41,8 @@ def test_ros_args_are_split_off_and_a_bare_remap_stays_the_tools():
     assert own == ["BAG", "--remap", "/a:=/b", "--loop"] and ros == ["replay", "--ros-args", "-r", "x:=y"]
 
 
-def replay_command(exe: list[str], bag: Path, env: dict, timeout: float = 60.0) -> tuple[int, str, int]:
+def replay_command(exe: list[str], bag: Path, env: dict, timeout: float = 60.0,
+                   expected: int = 10) -> tuple[int, str, int]:
     """Run ``exe BAG --remap /camera/image_raw:=/image`` and count what arrives on /image: (rc, output, count)."""
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=int(env["ROS_DOMAIN_ID"]))
@@ -55,6 +57,9 @@ def replay_command(exe: list[str], bag: Path, env: dict, timeout: float = 60.0) 
         args = [str(bag), "--remap", "/camera/image_raw:=/image", "--wait-for-subscribers", "20", "--delay", "0.5",
                 "--quiet"]
         r = subprocess.run(exe + args, env=env, capture_output=True, text=True, timeout=timeout)
+        deadline = time.monotonic() + 5.0  # the listener's executor may still be taking the last delivered frames
+        while len(got) < expected and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         ex.shutdown()
         th.join(timeout=5)

@@ -221,9 +221,14 @@ class Replayer:
                 # would otherwise leave sim time short of the last messages
                 self._publish_clock()
 
-    def close(self) -> None:
+    def close(self, ack_timeout_s: float = 2.0) -> None:
+        """Stop, and give reliable subscribers up to ``ack_timeout_s`` to acknowledge the last messages before the
+        publishers go: a replay that exits at once can lose its final frames in flight."""
+        from rclpy.duration import Duration
+
         self.stop()
         for p in self.publishers.values():
+            p.wait_for_all_acked(Duration(nanoseconds=int(ack_timeout_s * 1e9)))
             self.node.destroy_publisher(p)
         if self._clock_pub is not None:
             self.node.destroy_publisher(self._clock_pub)
