@@ -527,12 +527,14 @@ class _Joint:
         """One frame of this joint: its level and why (``unchecked``, ``stale``, ``no_encoder`` or ``checked``).
         The one place of the rules; :meth:`FaultMonitor.update` words the messages, ``offline.bags.tune_monitor``
         replays it joint by joint."""
+        if not has_encoder:  # STALE whether or not the camera could check the joint: the encoder is what is missing
+            last = self.last_checked if self.last_checked is not None else start
+            if t - last > cfg.stale_after_s:
+                return Level.STALE, "stale"
+            return self.latched, "no_encoder" if check_warn or check_error else "unchecked"
         if not (check_warn or check_error):
             self.last_checked = t  # the joint was looked at: not stale, just not checkable
             return self.latched, "unchecked"  # a raised level stays raised (never raised here) until a check clears it
-        if not has_encoder:
-            last = self.last_checked if self.last_checked is not None else start
-            return (Level.STALE, "stale") if t - last > cfg.stale_after_s else (self.latched, "no_encoder")
         if check_warn:
             self.warn.step(t, d, warn, cfg)
         if check_error:

@@ -739,6 +739,39 @@ def test_a_joint_whose_thresholds_cannot_be_exceeded_is_not_called_in_agreement(
         assert np.isnan(mon.coverage()[0][3]) or mon.coverage()[0][3] == 0.0
 
 
+def test_an_encoder_dropout_goes_stale_also_on_a_joint_the_camera_cannot_check():
+    """Joint 4 with its thresholds off (the shipped wrist's) and joint 5 at low confidence lose their encoder value for
+    2.5 s: both go STALE after stale_after_s like the others, saying why (the long run once missed two such dropouts
+    on joint 4: a joint the camera could not check was never called stale)."""
+    from armpose_ros.monitor import Check
+
+    w, e = list(WARN), list(ERROR)
+    w[3], e[3] = 179.0, 180.0
+    mon = FaultMonitor(MonitorConfig(
+        J, tuple(w), tuple(e), persistence_s=0.5, clear_fraction=0.7, clear_time_s=1.0, min_confidence=0.99,
+        stale_after_s=1.0, step_warn_deg=(3.0,) * 6, step_error_deg=(8.0,) * 6))
+    conf = np.array([1.0, 1.0, 1.0, 1.0, 0.01, 1.0])
+
+    def enc(t):
+        q = motion(t)
+        if 2.0 <= t < 4.5:
+            q[3:5] = np.nan
+        return q
+
+    ts, lv = [], []
+    for t in np.arange(0.0, 6.0, DT):
+        reps = mon.update(t, motion(t), conf, enc(t))
+        ts.append(t)
+        lv.append([r.level for r in reps])
+        if abs(t - 4.0) < DT / 2:
+            assert [reps[j].check for j in (3, 4)] == [Check.STALE] * 2, reps[3:5]
+            assert all("no encoder value for" in reps[j].message for j in (3, 4))
+    ts, lv = np.array(ts), np.array(lv)
+    assert (lv[(ts > 3.1) & (ts < 4.5)][:, 3:5] == Level.STALE).all()
+    assert (lv[ts < 2.9][:, 3:5] != Level.STALE).all() and (lv[ts >= 4.6][:, 3:5] != Level.STALE).all()
+    assert (lv[:, [0, 1, 2, 5]] == Level.OK).all()
+
+
 def test_an_error_threshold_that_cannot_be_exceeded_leaves_a_warn_only_check():
     from armpose_ros.monitor import Check
 
