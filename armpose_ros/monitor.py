@@ -20,7 +20,8 @@ difference ``|wrap(estimate - encoder)|`` with a WARN and an ERROR threshold:
   neither break nor reset a run above (or below) a threshold; a gap of more than
   ``persistence_s`` without a check restarts the timers;
 * **no encoder value** at an image stamp (dropout, NaN): the joint keeps its
-  level and its timers; after ``stale_after_s`` without a comparison it is STALE;
+  level and its timers; after ``stale_after_s`` without an encoder value it is STALE, also while the camera
+  cannot check the joint;
 * **step check** (``step_warn_deg`` / ``step_error_deg``, off unless set): the camera's
   absolute error on a joint is several degrees and changes slowly with the pose, so a small
   encoder offset hides under the absolute thresholds; but an offset is a *jump* of the encoder

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..dds import use_package_dds_profile
@@ -224,8 +225,6 @@ class Replayer:
     def close(self, ack_timeout_s: float = 2.0) -> None:
         """Stop, and give reliable subscribers up to ``ack_timeout_s`` to acknowledge the last messages before the
         publishers go: a replay that exits at once can lose its final frames in flight."""
-        from rclpy.duration import Duration
-
         self.stop()
         for p in self.publishers.values():
             p.wait_for_all_acked(Duration(nanoseconds=int(ack_timeout_s * 1e9)))
