@@ -179,7 +179,7 @@ def run(args) -> int:
 
 def remonitor(args, scen, work: Path, out: Path, overrides: dict) -> int:
     """--remonitor: today's monitor (with --params-file's thresholds) on the inputs the last replays recorded,
-    scored as the node's statuses would be (offline.bags.remonitor): seconds, not a replay."""
+    scored as the node's statuses would be (offline.bags.remonitor): minutes, not a replay."""
     from offline.bags import remonitor as rm
     from offline.bags.score import summarize, write_report
 

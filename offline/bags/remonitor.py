@@ -6,7 +6,7 @@ node records every ``FaultMonitor.update``'s inputs (``EstimatorNode.monitor_inp
 confidence, encoder, encoder jumps, the seeded fit's discrepancy and sigma; the fits' costs) and
 ``offline.bags.bagrun`` saves them beside the recording (``monitor_inputs.npz``). Here they go through today's
 monitor, with the recorded node parameters or others, and the statuses it gives are scored as the node's would be,
-in seconds:
+without a replay (8-10 minutes of one core for the long run's 25 bags):
 
     python benchmarks/fault_detection.py --remonitor --out /tmp/fd_remonitor [--params-file candidate.yaml]
 
