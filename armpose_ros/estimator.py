@@ -278,9 +278,7 @@ class Estimator:
         shoulder's near-twin, both: (3,)) on ``est``'s cloud, in that order (NaN for a twin outside the joint
         limits): the image's own say between poses the nearest-to-the-encoder rule treats as equal (the
         shoulder's near-twin changes thousands of silhouette pixels)."""
-        robot, q = self.robot, np.asarray(est.q, dtype=float)
-        shoulder = robot.shoulder_twin(q)
-        twins = [robot.wrist_flip(q), shoulder, None if shoulder is None else robot.wrist_flip(shoulder)]
+        twins = self.robot.image_twin_slots(np.asarray(est.q, dtype=float))
         out = np.full(3, np.nan)
         ok = [k for k, tw in enumerate(twins) if tw is not None]
         if ok:

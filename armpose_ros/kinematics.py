@@ -230,10 +230,13 @@ class RobotModel:
     def image_twins(self, q) -> list[np.ndarray]:
         """The poses a single image may be read as instead of q: the wrist twin, the shoulder twin and both
         (those within the limits).  The fault monitor compares an encoder with the one nearest it."""
-        tw = [self.wrist_flip(q), self.shoulder_twin(q)]
-        if tw[1] is not None:
-            tw.append(self.wrist_flip(tw[1]))
-        return [t for t in tw if t is not None]
+        return [t for t in self.image_twin_slots(q) if t is not None]
+
+    def image_twin_slots(self, q) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """:meth:`image_twins` in fixed places, (wrist, shoulder, both), None for one outside the limits: for
+        figures kept per twin."""
+        shoulder = self.shoulder_twin(q)
+        return self.wrist_flip(q), shoulder, None if shoulder is None else self.wrist_flip(shoulder)
 
     def _into_limits(self, f: np.ndarray, joints, tolerance: float = TWIN_LIMIT_TOLERANCE) -> np.ndarray | None:
         """The twin's angles brought into the limits by whole turns; one at most ``tolerance`` outside is put
