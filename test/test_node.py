@@ -815,6 +815,9 @@ def _send_bad(sh, topic, kind):
         assert drv.send_image(last - 1.0) is not None
     elif (topic, kind) == ("sync", "no_encoder_at_image"):
         drv.send_joints(t, motion(t))
+        buf, end = sh["node"].buffer, time.monotonic() + 5.0  # the sample is in before the image (two topics race)
+        while (buf.newest_stamp or 0.0) < t - 1e-6 and time.monotonic() < end:
+            time.sleep(0.005)
         sh["t"] = t + 0.5
         assert drv.send_image(sh["t"]) is not None
     else:
